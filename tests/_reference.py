@@ -1,0 +1,116 @@
+"""Independent references: numpy/scipy/python-control code that shares nothing with the
+library, written from the paper's equations (as restated in shared/paper/NOTES.md)."""
+
+import numpy as np
+import scipy.integrate
+import scipy.linalg
+
+
+def a0_d_w(vehicle, vel):
+    a = np.asarray(vehicle.damping)
+    b = np.asarray(vehicle.input_matrix)
+    k = np.asarray(vehicle.gains)
+    u, v, r = vel
+    s_nu = np.array([[0, -r, 0], [r, 0, 0], [-v, u, 0]], float)
+    a0 = np.zeros((6, 6))
+    a0[:3, :3] = a - b @ k[:, :3]
+    a0[:3, 3:] = -b @ k[:, 3:]
+    a0[3:, :3] = np.eye(3)
+    a0[3:, 3:] = s_nu.T
+    d = np.zeros(6)
+    d[:3] = (a - b @ np.asarray(vehicle.feedforward_inverse) @ np.asarray(vehicle.model_damping)) @ np.asarray(vel)
+    w = np.zeros((6, 6))
+    w[:3, :3] = np.asarray(vehicle.noise)
+    return a0, d, w
+
+
+def _jump(vel_prev, vel_next):
+    j = np.zeros(6)
+    j[:3] = np.asarray(vel_next) - np.asarray(vel_prev)
+    return j
+
+
+def ode_moments(vehicle, velocities, durations, times, mean0=None, cov0=None,
+                rtol=1e-11, atol=1e-18):
+    """Integrate the mean and variance ODEs (40), (32) with solve_ivp, maneuver by
+    maneuver, applying (44)-(45) between them. Returns mean (K, 6), cov (K, 6, 6)."""
+    velocities = np.asarray(velocities, float)
+    durations = np.asarray(durations, float)
+    times = np.asarray(times, float)
+    mean = np.zeros(6) if mean0 is None else np.asarray(mean0, float)
+    cov = np.zeros((6, 6)) if cov0 is None else np.asarray(cov0, float)
+    out_m = np.full((len(times), 6), np.nan)
+    out_c = np.full((len(times), 6, 6), np.nan)
+    start = 0.0
+    for j, (vel, dur) in enumerate(zip(velocities, durations)):
+        a0, d, w = a0_d_w(vehicle, vel)
+        end = start + dur
+
+        def rhs(t, y):
+            e = y[:6]
+            s = y[6:].reshape(6, 6)
+            return np.concatenate([a0 @ e + d, (a0 @ s + s @ a0.T + w).ravel()])
+
+        if j == 0:
+            sel = (times >= start) & (times <= end)
+        else:
+            sel = (times > start) & (times <= end)
+        y0 = np.concatenate([mean, cov.ravel()])
+        if dur > 0:
+            t_eval = np.sort(times[sel] - start)
+            sol = scipy.integrate.solve_ivp(rhs, (0.0, dur), y0, method="DOP853",
+                                            t_eval=np.unique(np.concatenate([t_eval, [dur]])),
+                                            rtol=rtol, atol=atol)
+            assert sol.success, sol.message
+            for i in np.nonzero(sel)[0]:
+                col = np.argmin(np.abs(sol.t - (times[i] - start)))
+                out_m[i] = sol.y[:6, col]
+                out_c[i] = sol.y[6:, col].reshape(6, 6)
+            yend = sol.y[:, -1]
+        else:
+            for i in np.nonzero(sel)[0]:
+                out_m[i], out_c[i] = mean, cov
+            yend = y0
+        mean = yend[:6].copy()
+        cov = yend[6:].reshape(6, 6).copy()
+        if j + 1 < len(durations):
+            mean = mean - _jump(vel, velocities[j + 1])
+        start = end
+    return out_m, out_c
+
+
+def expm_step(a0, d, w, tau):
+    """One maneuver by scipy.linalg.expm: augmented matrix for the mean, Van Loan for Q."""
+    n = a0.shape[0]
+    aug = np.zeros((n + 1, n + 1))
+    aug[:n, :n] = a0
+    aug[:n, n] = d
+    e = scipy.linalg.expm(aug * tau)
+    vl = np.block([[-a0, w], [np.zeros((n, n)), a0.T]])
+    f = scipy.linalg.expm(vl * tau)
+    phi = e[:n, :n]
+    q = f[n:, n:].T @ f[:n, n:]
+    return phi, e[:n, n], 0.5 * (q + q.T)
+
+
+def y2y1_cov(a0, w, cov0, tau):
+    """The paper's (33)-(35): Σ₀(τ) = Y₂ Y₁⁻¹ with Y = e^{Mτ} [I; Σ₀(0)]."""
+    n = a0.shape[0]
+    m = np.block([[-a0.T, np.zeros((n, n))], [w, a0]])
+    y = scipy.linalg.expm(m * tau) @ np.vstack([np.eye(n), cov0])
+    return y[n:] @ np.linalg.inv(y[:n])
+
+
+def expm_loop_final(vehicle, velocities, durations, mean0=None, cov0=None):
+    """Final-time moments by an expm loop over maneuvers (the benchmark's scipy baseline
+    in its most accurate form)."""
+    mean = np.zeros(6) if mean0 is None else np.asarray(mean0, float)
+    cov = np.zeros((6, 6)) if cov0 is None else np.asarray(cov0, float)
+    for j, (vel, dur) in enumerate(zip(velocities, durations)):
+        a0, d, w = a0_d_w(vehicle, vel)
+        phi, g, q = expm_step(a0, d, w, dur)
+        mean = phi @ mean + g
+        cov = phi @ cov @ phi.T + q
+        if j + 1 < len(durations):
+            mean = mean - _jump(vel, velocities[j + 1])
+    return mean, cov

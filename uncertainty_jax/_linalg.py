@@ -1,0 +1,52 @@
+"""Small dense linear algebra written for batches of tiny matrices.
+
+XLA's CPU backend lowers a batched ``dot_general`` of 6x6 matrices to one library call
+per matrix, which costs about half a microsecond each. Written as a broadcast multiply
+followed by a reduction, the same product fuses into one vectorised loop and runs about
+ten to twenty times faster (measured in ``benchmarks/``). Every product on the hot path
+therefore goes through :func:`mm` and :func:`mv`.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def mm(x, y):
+    """Matrix product ``x @ y`` over leading batch axes, as a fused broadcast-reduce."""
+    return jnp.sum(x[..., :, :, None] * y[..., None, :, :], axis=-2)
+
+
+def mv(x, v):
+    """Matrix-vector product ``x @ v`` over leading batch axes."""
+    return jnp.sum(x * v[..., None, :], axis=-1)
+
+
+def mt(x):
+    """Transpose of the last two axes."""
+    return jnp.swapaxes(x, -1, -2)
+
+
+def sym(x):
+    """Symmetric part ``(x + xᵀ) / 2``; covariances are re-symmetrised after every update."""
+    return 0.5 * (x + mt(x))
+
+
+def congruence(phi, sigma):
+    """``phi @ sigma @ phiᵀ``, symmetrised."""
+    return sym(mm(mm(phi, sigma), mt(phi)))
+
+
+def solve_lyapunov(a, c):
+    """Solve ``a x + x aᵀ + c = 0`` for ``x`` by a Kronecker-product linear solve.
+
+    Equivalent to ``scipy.linalg.solve_continuous_lyapunov(a, -c)`` and
+    ``control.lyap(a, c)``. Intended for the small (n <= 12) matrices of this library:
+    the linear system has n² unknowns.
+    """
+    n = a.shape[-1]
+    eye = jnp.eye(n, dtype=a.dtype)
+    # Row-major vec: vec(a x) = (a ⊗ I) vec(x), vec(x aᵀ) = (I ⊗ a) vec(x).
+    op = jnp.kron(a, eye) + jnp.kron(eye, a)
+    x = jnp.linalg.solve(op, -c.reshape(c.shape[:-2] + (n * n,))[..., None])
+    return x.reshape(c.shape)

@@ -1,0 +1,281 @@
+"""Mean and covariance of the path-following error along a plan, at any times."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _checks
+from ._dynamics import error_dynamics
+from ._linalg import congruence, mm, mv
+from ._plan import Plan, arc, compose, start_poses
+from ._transition import DEFAULT_SQUARINGS, norm1, squarings_for, transition
+from ._vehicle import Vehicle
+
+_MOMENT_FIELDS = ["mean", "cov", "mean_global", "cov_global", "reference", "valid"]
+
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=_MOMENT_FIELDS,
+                   meta_fields=[])
+@dataclasses.dataclass(frozen=True)
+class Moments:
+    """Error statistics at the requested times; a pytree.
+
+    **Fields** (``...`` is the broadcast batch shape, K the number of times):
+
+    - ``mean``: ``ē₀``, reference-local, (..., K, 6), ordered
+      ``[u_e, v_e, r_e, x_e, y_e, ψ_e]``; ``y_e`` (index 4) is the cross-track error.
+    - ``cov``: ``Σ₀``, (..., K, 6, 6).
+    - ``mean_global``: ``ē = J_r ē₀``, (..., K, 6) (23).
+    - ``cov_global``: ``Σ = J_r Σ₀ J_rᵀ``, (..., K, 6, 6) (24).
+    - ``reference``: the exact reference pose ``η_r = [X, Y, ψ]``, (..., K, 3).
+    - ``valid``: (...) bool. False where the inputs were invalid in a way that could
+      only be seen at run time (under ``jit``), or where the static number of doublings
+      was too small; the other fields are NaN there.
+    """
+
+    mean: jax.Array
+    cov: jax.Array
+    mean_global: jax.Array
+    cov_global: jax.Array
+    reference: jax.Array
+    valid: jax.Array
+
+    @property
+    def cross_track_std(self) -> jax.Array:
+        """Standard deviation of the cross-track error ``y_e``, (..., K)."""
+        return jnp.sqrt(jnp.maximum(self.cov[..., 4, 4], 0.0))
+
+
+def _rotate_position_block(x, psi, *, matrix: bool):
+    """Apply ``J_r = blockdiag(I₃, J(ψ))`` (23): only indices 3, 4 rotate."""
+    c, s = jnp.cos(psi), jnp.sin(psi)
+    if not matrix:
+        x3, x4 = x[..., 3], x[..., 4]
+        return x.at[..., 3].set(c * x3 - s * x4).at[..., 4].set(s * x3 + c * x4)
+    c, s = c[..., None], s[..., None]
+    r3, r4 = x[..., 3, :], x[..., 4, :]
+    x = x.at[..., 3, :].set(c * r3 - s * r4).at[..., 4, :].set(s * r3 + c * r4)
+    c3, c4 = x[..., :, 3], x[..., :, 4]
+    return x.at[..., :, 3].set(c * c3 - s * c4).at[..., :, 4].set(s * c3 + c * c4)
+
+
+def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings):
+    """One plan: velocities (M, 3), durations (M,), times (K,); see :func:`propagate`."""
+    s_full, s_step = squarings
+    a0, d, w = error_dynamics(vehicle, velocities)
+    dtype = a0.dtype
+    num = durations.shape[0]
+    ends = jnp.cumsum(durations)
+    starts = ends - durations
+
+    # Whole maneuvers, chained with the transition rule (44)-(45): the position error and
+    # the covariance are continuous, the velocity error jumps by −Δν_r. Only the start of
+    # each maneuver is needed, so the last maneuver's whole-span operator is never formed.
+    phi, g, q, ok_full = transition(a0[:-1], d[:-1], w, durations[:-1], s_full)
+    jumps = velocities[1:] - velocities[:-1]
+    jumps = jnp.concatenate([jumps, jnp.zeros_like(jumps)], axis=-1)
+
+    def across(carry, op):
+        mean, cov = carry
+        phi_m, g_m, q_m, jump_m = op
+        end = (mv(phi_m, mean) + g_m - jump_m, congruence(phi_m, cov) + q_m)
+        return end, end
+
+    _, (later_mean, later_cov) = jax.lax.scan(across, (mean0, cov0), (phi, g, q, jumps))
+    start_mean = jnp.concatenate([mean0[None], later_mean])
+    start_cov = jnp.concatenate([cov0[None], later_cov])
+
+    # Output times, in increasing order. A time on a boundary belongs to the maneuver
+    # that ends there (left limit); each time is reached from the previous one when both
+    # lie in the same maneuver, else from the start of its maneuver, so every step is
+    # short and the per-maneuver operators are never recomputed for long spans.
+    order = jnp.argsort(times)
+    ts = times[order]
+    idx = jnp.clip(jnp.searchsorted(ends, ts, side="left"), 0, num - 1)
+    tau = jnp.clip(ts - starts[idx], 0.0, durations[idx])
+    same = jnp.concatenate([jnp.zeros((1,), bool), idx[1:] == idx[:-1]])
+    since_prev = jnp.concatenate([ts[:1], ts[1:] - ts[:-1]])
+    step = jnp.where(same, jnp.minimum(since_prev, tau), tau)
+    phi_k, g_k, q_k, ok_step = transition(a0[idx], d[idx], w, step, s_step)
+
+    def along(carry, op):
+        mean, cov = carry
+        same_k, m_start, c_start, phi_t, g_t, q_t = op
+        mean = jnp.where(same_k, mean, m_start)
+        cov = jnp.where(same_k, cov, c_start)
+        out = (mv(phi_t, mean) + g_t, congruence(phi_t, cov) + q_t)
+        return out, out
+
+    init = (mean0, cov0)
+    _, (mean, cov) = jax.lax.scan(
+        along, init, (same, start_mean[idx], start_cov[idx], phi_k, g_k, q_k)
+    )
+    inverse = jnp.argsort(order)
+    mean, cov, idx, tau = mean[inverse], cov[inverse], idx[inverse], tau[inverse]
+
+    pose0 = start_poses(velocities, durations)
+    reference = compose(pose0[idx], arc(velocities[idx], tau))
+    psi = reference[..., 2]
+    mean_global = _rotate_position_block(mean, psi, matrix=False)
+    cov_global = _rotate_position_block(cov, psi, matrix=True)
+
+    total = ends[-1]
+    tol = 8 * jnp.finfo(dtype).eps * jnp.maximum(total, 1.0)
+    valid = (
+        jnp.all(jnp.isfinite(velocities)) & jnp.all(jnp.isfinite(durations))
+        & jnp.all(durations >= 0) & jnp.all(jnp.isfinite(times))
+        & jnp.all(times >= -tol) & jnp.all(times <= total + tol)
+        & jnp.all(ok_full) & jnp.all(ok_step)
+        & jnp.all(jnp.isfinite(mean)) & jnp.all(jnp.isfinite(cov))
+    )
+    poison = lambda x: jnp.where(valid, x, jnp.nan)  # noqa: E731
+    return Moments(poison(mean), poison(cov), poison(mean_global), poison(cov_global),
+                   poison(reference), valid)
+
+
+@functools.partial(jax.jit, static_argnames=("squarings", "vehicle_batched"))
+def _propagate_flat(vehicle, velocities, durations, times, mean0, cov0, squarings,
+                    vehicle_batched):
+    in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, 0, None)
+    fn = jax.vmap(_propagate_one, in_axes=in_axes)
+    return fn(vehicle, velocities, durations, times, mean0, cov0, squarings)
+
+
+def _host_squarings(vehicle, velocities, durations, times):
+    """Doublings needed for the whole-maneuver and the between-times operators."""
+    k = np.asarray(vehicle.gains, np.float64)
+    b = np.asarray(vehicle.input_matrix, np.float64)
+    a = np.asarray(vehicle.damping, np.float64)
+    top = np.concatenate([a - b @ k[..., :, :3], -b @ k[..., :, 3:]], axis=-1)
+    # ‖A₀‖₁ <= largest column sum of the feedback rows + that of [I₃, S_νᵀ] (29).
+    vel = np.abs(np.asarray(velocities, np.float64))
+    speed = np.max(vel.sum(-1), initial=0.0)
+    bound = float(np.max(np.abs(top).sum(-2), initial=0.0)) + max(1.0, speed)
+    dur = np.asarray(durations, np.float64)
+    longest = float(np.max(dur, initial=0.0))
+    ts = np.sort(np.asarray(times, np.float64), axis=-1)
+    gap = np.concatenate([ts[..., :1], np.diff(ts, axis=-1)], axis=-1)
+    step = min(longest, float(np.max(gap, initial=0.0)))
+    # Round up to an even count so that similar batches share one compiled program.
+    even = lambda s: s + (s % 2)  # noqa: E731
+    return even(squarings_for(bound * longest)), even(squarings_for(bound * step))
+
+
+def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_cov=None,
+              *, squarings: int | None = None) -> Moments:
+    """Mean and covariance of the tracking error at ``times``, in closed form.
+
+    Per maneuver the reference-local error obeys ``ė₀ = A₀e₀ + d + w`` (40) with constant
+    coefficients (27), (39), (43), so (transition operators, see ``_transition``)
+
+    - mean (30), (41): ``ē₀(t) = e^{A₀τ} ē₀(t₀) + ∫₀^τ e^{A₀s} ds · d``;
+    - covariance (32): ``Σ₀(t) = e^{A₀τ} Σ₀(t₀) e^{A₀ᵀτ} + ∫₀^τ e^{A₀s} W e^{A₀ᵀs} ds``;
+    - between maneuvers (44)-(45): ``ν_e⁺ = ν_e⁻ − (ν_r⁺ − ν_r⁻)``, position error and
+      covariance unchanged;
+    - global frame (23)-(24): ``ē = J_r ē₀``, ``Σ = J_r Σ₀ J_rᵀ``.
+
+    **Times on a boundary.** A time exactly at the end of maneuver j returns the moments
+    at the end of maneuver j, before the transition jump (the left limit); any later time
+    is past the jump. ``t = 0`` returns the initial moments, and the plan's end time the
+    moments at the end of its last maneuver of positive duration (padding is inert).
+
+    **Arguments:**
+
+    - ``vehicle``: a :class:`Vehicle` (leading batch axes broadcast with the plan's).
+    - ``plan``: a :class:`Plan`, batch shape ``P``.
+    - ``times``: seconds from the plan's start, shape (..., K), broadcast against ``P``;
+      any order, each within ``[0, plan duration]``.
+    - ``initial_mean``: ``ē₀(0)`` relative to the first maneuver's reference, (..., 6);
+      default zero.
+    - ``initial_cov``: ``Σ₀(0)``, (..., 6, 6), symmetric PSD; default zero.
+    - ``squarings``: static number of doublings for every operator. By default it is
+      chosen from the data when the values are concrete, and is 24 under a
+      transformation (jit/grad of a caller), which covers ``‖A₀‖₁·τ <= 2·10⁶``.
+
+    **Returns:** :class:`Moments`.
+
+    The numerical core is one jitted, vmapped XLA program for the whole batch; this
+    function composes with ``jax.jit``, ``jax.vmap``, ``jax.grad`` and ``jax.jacfwd``.
+    Invalid values raise ``ValueError`` here when they are concrete; under a
+    transformation they set ``valid = False`` (and NaN) in the result.
+    """
+    if not isinstance(vehicle, Vehicle):
+        raise TypeError(f"vehicle must be a uncertainty_jax.Vehicle, got {type(vehicle).__name__}")
+    if not isinstance(plan, Plan):
+        raise TypeError(f"plan must be a uncertainty_jax.Plan, got {type(plan).__name__}")
+    times = _checks.as_float_array(times, "times", (None,), batch=True)
+    num_times = times.shape[-1]
+    if num_times < 1:
+        raise ValueError("times must hold at least one time, got shape "
+                         f"{tuple(times.shape)}")
+    dtype = jnp.result_type(vehicle.damping, vehicle.input_matrix, vehicle.gains,
+                            vehicle.noise, vehicle.feedforward_inverse,
+                            vehicle.model_damping, plan.velocities, plan.durations, times)
+    if initial_mean is None:
+        initial_mean = jnp.zeros((6,), dtype)
+    if initial_cov is None:
+        initial_cov = jnp.zeros((6, 6), dtype)
+    mean0 = _checks.as_float_array(initial_mean, "initial_mean", (6,), batch=True)
+    cov0 = _checks.as_float_array(initial_cov, "initial_cov", (6, 6), batch=True)
+    dtype = jnp.result_type(dtype, mean0, cov0)
+    _checks.check_finite(mean0, "initial_mean")
+    _checks.check_symmetric_psd(cov0, "initial_cov")
+
+    vehicle_batch = tuple(vehicle.damping.shape[:-2])
+    for name in ("input_matrix", "noise", "gains", "feedforward_inverse", "model_damping"):
+        if tuple(getattr(vehicle, name).shape[:-2]) != vehicle_batch:
+            raise ValueError(
+                f"vehicle fields must share one batch shape: damping has {vehicle_batch}, "
+                f"{name} has {tuple(getattr(vehicle, name).shape[:-2])}"
+            )
+    try:
+        batch = tuple(np.broadcast_shapes(plan.batch_shape, times.shape[:-1],
+                                          mean0.shape[:-1], cov0.shape[:-2], vehicle_batch))
+    except ValueError:
+        raise ValueError(
+            "batch shapes do not broadcast: plan " f"{plan.batch_shape}, times "
+            f"{tuple(times.shape[:-1])}, initial_mean {tuple(mean0.shape[:-1])}, "
+            f"initial_cov {tuple(cov0.shape[:-2])}, vehicle {vehicle_batch}"
+        ) from None
+
+    if _checks.is_concrete(times, plan.durations):
+        total = np.asarray(plan.total_duration, np.float64)
+        t = np.asarray(times, np.float64)
+        _checks.check_finite(t, "times")
+        tol = 8 * float(jnp.finfo(dtype).eps) * np.maximum(total, 1.0)[..., None]
+        if np.any(t < -tol) or np.any(t > total[..., None] + tol):
+            raise ValueError(
+                f"times must lie in [0, plan duration]; got times in [{t.min():.6g}, "
+                f"{t.max():.6g}] for plan durations in [{total.min():.6g}, {total.max():.6g}]"
+            )
+    if squarings is None:
+        leaves = (vehicle.damping, vehicle.input_matrix, vehicle.gains, plan.velocities,
+                  plan.durations, times)
+        if _checks.is_concrete(*leaves):
+            squarings = _host_squarings(vehicle, plan.velocities, plan.durations, times)
+        else:
+            squarings = (DEFAULT_SQUARINGS, DEFAULT_SQUARINGS)
+    elif isinstance(squarings, int) and squarings >= 0:
+        squarings = (squarings, squarings)
+    else:
+        raise ValueError(f"squarings must be a non-negative int or None, got {squarings!r}")
+
+    m = plan.num_maneuvers
+    size = int(np.prod(batch, dtype=np.int64))
+    flat = lambda x, tail: jnp.broadcast_to(x.astype(dtype), batch + tail).reshape(  # noqa: E731
+        (size,) + tail)
+    vel = flat(plan.velocities, (m, 3))
+    dur = flat(plan.durations, (m,))
+    ts = flat(times, (num_times,))
+    m0 = flat(mean0, (6,))
+    c0 = flat(cov0, (6, 6))
+    vehicle_batched = bool(vehicle_batch)
+    if vehicle_batched:
+        vehicle = jax.tree_util.tree_map(lambda x: flat(x, x.shape[-2:]), vehicle)
+    out = _propagate_flat(vehicle, vel, dur, ts, m0, c0, squarings, vehicle_batched)
+    return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), out)

@@ -1,0 +1,98 @@
+"""The vehicle: true plant (1)-(2) and its linear full-state feedback controller."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from . import _checks
+from ._lqr import design_gains
+
+_FIELDS = ["damping", "input_matrix", "noise", "gains", "feedforward_inverse", "model_damping"]
+
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=_FIELDS, meta_fields=[])
+@dataclasses.dataclass(frozen=True)
+class Vehicle:
+    """A planar vehicle under linear full-state feedback (paper §II).
+
+    True plant (1): ``ν̇ = a ν + b τ + w_ν`` with white noise of intensity ``W_ν``.
+    Controller (11)-(12), (36), (42):
+    ``τ = −K_ν ν_e − K_η0 J(ψ_r)ᵀ η_e − b̂_inv â ν_r``.
+
+    **Fields** (leading batch axes are allowed, e.g. one vehicle per quadrature node):
+
+    - ``damping``: true a, shape (3, 3).
+    - ``input_matrix``: true b, shape (3, m); m < 3 is an underactuated vehicle (§IV.A).
+    - ``noise``: ``W_ν``, shape (3, 3), symmetric positive semi-definite.
+    - ``gains``: ``K = [K_ν | K_η0]``, shape (m, 6), designed in reference-local
+      coordinates (see :func:`design_gains`).
+    - ``feedforward_inverse``: ``b̂_inv``, shape (m, 3), (36).
+    - ``model_damping``: the controller's ``â``, shape (3, 3); defaults to ``damping``
+      (no model error). A different ``â`` or ``b̂_inv`` gives the forcing of (43).
+
+    It is a pytree whose six fields are leaves, so it passes through ``jit``/``vmap``.
+    """
+
+    damping: jax.Array
+    input_matrix: jax.Array
+    noise: jax.Array
+    gains: jax.Array
+    feedforward_inverse: jax.Array
+    model_damping: jax.Array | None = None
+
+    def __post_init__(self):
+        values = [getattr(self, f) for f in _FIELDS[:-1]]
+        if self.model_damping is None:
+            object.__setattr__(self, "model_damping", self.damping)
+        # JAX rebuilds pytrees with placeholder leaves (None, object(), in_axes ints) while
+        # transforming; only real numeric inputs are converted and checked.
+        if not all(_checks.is_arraylike(v) and not isinstance(v, int) for v in values):
+            return
+        cvt = functools.partial(_checks.as_float_array, batch=True)
+        b = cvt(self.input_matrix, "input_matrix", (3, None))
+        m = b.shape[-1]
+        if m < 1:
+            raise ValueError("input_matrix must have at least one column, got shape (3, 0)")
+        fields = {
+            "damping": cvt(self.damping, "damping", (3, 3)),
+            "input_matrix": b,
+            "noise": cvt(self.noise, "noise", (3, 3)),
+            "gains": cvt(self.gains, "gains", (m, 6)),
+            "feedforward_inverse": cvt(self.feedforward_inverse, "feedforward_inverse", (m, 3)),
+            "model_damping": cvt(self.model_damping, "model_damping", (3, 3)),
+        }
+        for name, value in fields.items():
+            object.__setattr__(self, name, value)
+            _checks.check_finite(value, name)
+        _checks.check_symmetric_psd(fields["noise"], "noise")
+
+    @property
+    def num_inputs(self) -> int:
+        """m, the number of control inputs."""
+        return self.input_matrix.shape[-1]
+
+
+def towing_tank(noise=None) -> Vehicle:
+    """The underactuated towing-tank vehicle of Section V, with its LQR gains.
+
+    - ``a = diag(−0.0357, −0.3, −0.286)``; ``b = [[0.0636, 0], [0, 0.05], [0, −0.156]]``
+      (throttle and rudder; sway unactuated) (46).
+    - ``W_ν = 10⁻³ I₃`` unless ``noise`` is given (a scalar multiplies I₃, or a 3×3 matrix).
+    - ``K``: LQR with ``Q = I₆``, ``R = 0.01 I₂`` at ``ν_r = [0.3, 0, 0]``.
+    - ``b_inv`` (47): the inverses of the first and third rows of b,
+      ``[[1/0.0636, 0, 0], [0, 0, −1/0.156]]`` (the paper prints these rounded, 15.7 and −6.42).
+    """
+    a = jnp.diag(jnp.asarray([-0.0357, -0.3, -0.286]))
+    b = jnp.asarray([[0.0636, 0.0], [0.0, 0.05], [0.0, -0.156]])
+    if noise is None:
+        noise = 1e-3
+    noise = jnp.asarray(noise, dtype=a.dtype)
+    if noise.ndim == 0:
+        noise = noise * jnp.eye(3, dtype=a.dtype)
+    gains = design_gains(a, b, jnp.eye(6), 0.01 * jnp.eye(2), jnp.asarray([0.3, 0.0, 0.0]))
+    b_inv = jnp.asarray([[1.0 / 0.0636, 0.0, 0.0], [0.0, 0.0, -1.0 / 0.156]])
+    return Vehicle(a, b, noise, gains, b_inv)
