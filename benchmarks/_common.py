@@ -1,0 +1,56 @@
+"""Shared helpers for the benchmark scripts: timing, environment record, plan sampling."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+
+import jax
+import numpy as np
+
+
+def environment(dtype) -> dict:
+    dev = jax.devices()[0]
+    return {
+        "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+        "device_count": jax.device_count(),
+        "cpu_count": os.cpu_count(),
+        "cpu": platform.processor() or platform.machine(),
+        "dtype": str(np.dtype(dtype)),
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def timed(fn, *, repeat=5):
+    """(first call incl. compilation, median of ``repeat`` later calls), in seconds.
+
+    Every call is waited for with ``block_until_ready``.
+    """
+    start = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - start
+    runs = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        runs.append(time.perf_counter() - start)
+    return first, float(np.median(runs))
+
+
+def random_plans(rng, batch, m=3):
+    """Random unique plans of the paper vehicle: speeds 0.1-0.5 m/s, yaw rates within
+    ±0.3 rad/s, small sway, durations 2-12 s."""
+    u = rng.uniform(0.1, 0.5, (batch, m))
+    v = rng.uniform(-0.05, 0.05, (batch, m))
+    r = rng.uniform(-0.3, 0.3, (batch, m))
+    return np.stack([u, v, r], -1), rng.uniform(2.0, 12.0, (batch, m))
+
+
+def write_json(path, payload):
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(payload, f, indent=2)
+    print(f"wrote {path}")

@@ -1,0 +1,46 @@
+"""The main job, the notebooks and the benchmarks run as a user would run them."""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_main_job_prints_table_and_writes_png(tmp_path):
+    png = tmp_path / "fig.png"
+    proc = subprocess.run([sys.executable, "-m", "uncertainty_jax", "--png", str(png)],
+                          capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "std y_e" in proc.stdout
+    rows = [l for l in proc.stdout.splitlines() if l.strip().startswith("30.00")]
+    assert rows, proc.stdout
+    std_end = float(rows[0].split()[-1])
+    assert 0.05 < std_end < 0.2  # Fig. 3: about 0.1 m
+    assert png.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("notebook", sorted((ROOT / "notebooks").glob("*.ipynb")),
+                         ids=lambda p: p.name)
+def test_notebook_executes(notebook):
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    nb = nbformat.read(notebook, as_version=4)
+    for cell in nb.cells:  # committed without outputs
+        assert not cell.get("outputs"), f"{notebook.name} has committed outputs"
+    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
+                            resources={"metadata": {"path": str(ROOT / "notebooks")}}).execute()
+
+
+@pytest.mark.slow
+def test_throughput_benchmark_quick(tmp_path):
+    out = tmp_path / "t.json"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "throughput.py"), "--quick",
+                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert data["dtype"] == "float64" and data["results"]
+    assert data["scipy_max_rel_cov_diff"] < 1e-10
