@@ -51,13 +51,14 @@ def ode_moments(vehicle, velocities, durations, times, mean0=None, cov0=None,
             s = y[6:].reshape(6, 6)
             return np.concatenate([a0 @ e + d, (a0 @ s + s @ a0.T + w).ravel()])
 
-        if j == 0:
-            sel = (times >= start) & (times <= end)
-        else:
-            sel = (times > start) & (times <= end)
+        # Left limits on boundaries; the last maneuver takes the plan's end (up to
+        # rounding of the times).
+        last = j + 1 == len(durations)
+        hi = (times <= end) | (last & (times <= end * (1 + 1e-12)))
+        sel = ((times >= start) if j == 0 else (times > start)) & hi
         y0 = np.concatenate([mean, cov.ravel()])
         if dur > 0:
-            t_eval = np.sort(times[sel] - start)
+            t_eval = np.clip(np.sort(times[sel] - start), 0.0, dur)
             sol = scipy.integrate.solve_ivp(rhs, (0.0, dur), y0, method="DOP853",
                                             t_eval=np.unique(np.concatenate([t_eval, [dur]])),
                                             rtol=rtol, atol=atol)

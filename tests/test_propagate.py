@@ -202,3 +202,26 @@ def test_float32_cross_track_std(paper):
     assert out.cov.dtype == jnp.float32
     std = np.asarray(out.cross_track_std)
     assert np.max(np.abs(std[1:] - ref[1:]) / ref[1:]) < 1e-3
+
+
+def test_uniform_grid_path_equals_general_path(tank):
+    """Evenly spaced times take a cheaper path (two operators per maneuver); it must
+    agree with the general per-time path."""
+    from uncertainty_jax._propagate import _propagate_flat
+    rng = np.random.default_rng(5)
+    vel = np.stack([rng.uniform(0.1, 0.5, (6, 4)), rng.uniform(-0.05, 0.05, (6, 4)),
+                    rng.uniform(-0.3, 0.3, (6, 4))], -1)
+    dur = rng.uniform(0.5, 6, (6, 4))
+    dur[2, 1] = 0.0  # an inner zero-duration maneuver
+    times = np.linspace(0, 1, 37) * dur.sum(-1, keepdims=True)
+    args = (tank, jnp.asarray(vel), jnp.asarray(dur), jnp.asarray(times),
+            jnp.zeros((6, 6)), jnp.zeros((6, 6, 6)), (12, 8), False)
+    general = _propagate_flat(*args, uniform=False)
+    uniform = _propagate_flat(*args, uniform=True)
+    assert bool(np.all(uniform.valid))
+    for a, b in [(uniform.mean, general.mean), (uniform.cov, general.cov)]:
+        assert rel_err(a, b) < 1e-12
+    # The public function picks the uniform path for such times and matches the ODE.
+    out = uj.propagate(tank, uj.Plan(vel[0], dur[0]), times[0])
+    m_ref, c_ref = ode_moments(tank, vel[0], dur[0], times[0])
+    assert rel_err(out.cov, c_ref) < 1e-8 and rel_err(out.mean, m_ref) < 1e-8

@@ -64,7 +64,20 @@ def _rotate_position_block(x, psi, *, matrix: bool):
     return x.at[..., :, 3].set(c * c3 - s * c4).at[..., :, 4].set(s * c3 + c * c4)
 
 
-def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings):
+def _take(table, idx):
+    """``table[idx]`` along axis 0. For the few rows of a per-maneuver table a one-hot
+    sum is one fused elementwise loop, much faster on CPU than XLA's gather."""
+    rows = table.shape[0]
+    if rows > 8:
+        return table[idx]
+    onehot = idx[:, None] == jnp.arange(rows)
+    onehot = onehot.reshape(onehot.shape + (1,) * (table.ndim - 1))
+    # where, not a product: a non-finite row must not leak into the others.
+    return jnp.sum(jnp.where(onehot, table[None], 0.0), axis=1)
+
+
+def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings,
+                   uniform):
     """One plan: velocities (M, 3), durations (M,), times (K,); see :func:`propagate`."""
     s_full, s_step = squarings
     a0, d, w = error_dynamics(vehicle, velocities)
@@ -94,14 +107,29 @@ def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings
     # that ends there (left limit); each time is reached from the previous one when both
     # lie in the same maneuver, else from the start of its maneuver, so every step is
     # short and the per-maneuver operators are never recomputed for long spans.
-    order = jnp.argsort(times)
-    ts = times[order]
+    if uniform:  # increasing by construction: no sort needed
+        order, ts = None, times
+    else:
+        order = jnp.argsort(times)
+        ts = times[order]
     idx = jnp.clip(jnp.searchsorted(ends, ts, side="left"), 0, num - 1)
     tau = jnp.clip(ts - starts[idx], 0.0, durations[idx])
     same = jnp.concatenate([jnp.zeros((1,), bool), idx[1:] == idx[:-1]])
     since_prev = jnp.concatenate([ts[:1], ts[1:] - ts[:-1]])
     step = jnp.where(same, jnp.minimum(since_prev, tau), tau)
-    phi_k, g_k, q_k, ok_step = transition(a0[idx], d[idx], w, step, s_step)
+    if uniform:
+        # Evenly spaced times: every step inside a maneuver has the same length, so two
+        # operators per maneuver serve all K times (one for the spacing, one for the
+        # first time after the maneuver's start).
+        first = jnp.zeros((num,), dtype).at[idx].add(jnp.where(same, 0.0, tau))
+        spacing = jnp.full((num,), ts[-1] - ts[0], dtype) / (ts.shape[0] - 1)
+        both = transition(jnp.concatenate([a0, a0]), jnp.concatenate([d, d]), w,
+                          jnp.concatenate([spacing, first]), s_step)
+        pick = jnp.where(same, idx, idx + num)
+        phi_k, g_k, q_k = (_take(x, pick) for x in both[:3])
+        ok_step = both[3]
+    else:
+        phi_k, g_k, q_k, ok_step = transition(a0[idx], d[idx], w, step, s_step)
 
     def along(carry, op):
         mean, cov = carry
@@ -113,10 +141,11 @@ def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings
 
     init = (mean0, cov0)
     _, (mean, cov) = jax.lax.scan(
-        along, init, (same, start_mean[idx], start_cov[idx], phi_k, g_k, q_k)
+        along, init, (same, _take(start_mean, idx), _take(start_cov, idx), phi_k, g_k, q_k)
     )
-    inverse = jnp.argsort(order)
-    mean, cov, idx, tau = mean[inverse], cov[inverse], idx[inverse], tau[inverse]
+    if order is not None:
+        inverse = jnp.argsort(order)
+        mean, cov, idx, tau = mean[inverse], cov[inverse], idx[inverse], tau[inverse]
 
     pose0 = start_poses(velocities, durations)
     reference = compose(pose0[idx], arc(velocities[idx], tau))
@@ -138,12 +167,26 @@ def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings
                    poison(reference), valid)
 
 
-@functools.partial(jax.jit, static_argnames=("squarings", "vehicle_batched"))
+@functools.partial(jax.jit, static_argnames=("squarings", "vehicle_batched", "uniform"))
 def _propagate_flat(vehicle, velocities, durations, times, mean0, cov0, squarings,
-                    vehicle_batched):
-    in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, 0, None)
+                    vehicle_batched, uniform=False):
+    in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, 0, None, None)
     fn = jax.vmap(_propagate_one, in_axes=in_axes)
-    return fn(vehicle, velocities, durations, times, mean0, cov0, squarings)
+    return fn(vehicle, velocities, durations, times, mean0, cov0, squarings, uniform)
+
+
+def _is_uniform_grid(times) -> bool:
+    """Host check: every row of ``times`` is increasing and evenly spaced (K >= 3)."""
+    t = np.asarray(times, np.float64)
+    if t.shape[-1] < 3:
+        return False
+    gaps = np.diff(t, axis=-1)
+    spacing = (t[..., -1] - t[..., 0]) / (t.shape[-1] - 1)
+    if np.any(spacing <= 0):
+        return False
+    # Steps equal to a few ulps of the times: linspace and arange grids pass.
+    tol = 64 * np.finfo(np.asarray(times).dtype).eps * np.maximum(np.abs(t).max(-1), 1.0)
+    return bool(np.all(np.abs(gaps - spacing[..., None]) <= tol[..., None]))
 
 
 def _host_squarings(vehicle, velocities, durations, times):
@@ -253,6 +296,7 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
                 f"times must lie in [0, plan duration]; got times in [{t.min():.6g}, "
                 f"{t.max():.6g}] for plan durations in [{total.min():.6g}, {total.max():.6g}]"
             )
+    uniform = _checks.is_concrete(times) and _is_uniform_grid(times)
     if squarings is None:
         leaves = (vehicle.damping, vehicle.input_matrix, vehicle.gains, plan.velocities,
                   plan.durations, times)
@@ -277,5 +321,6 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
     vehicle_batched = bool(vehicle_batch)
     if vehicle_batched:
         vehicle = jax.tree_util.tree_map(lambda x: flat(x, x.shape[-2:]), vehicle)
-    out = _propagate_flat(vehicle, vel, dur, ts, m0, c0, squarings, vehicle_batched)
+    out = _propagate_flat(vehicle, vel, dur, ts, m0, c0, squarings, vehicle_batched,
+                          uniform)
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), out)
