@@ -67,11 +67,11 @@ def test_second_batch_does_not_recompile(tank):
     rng = np.random.default_rng(1)
     times = np.linspace(0, 6, 5)
     uj.propagate(tank, random_plans(rng, 16), times).cov.block_until_ready()
-    from uncertainty_jax._propagate import _propagate_flat
-    before = _propagate_flat._cache_size()
+    from uncertainty_jax._propagate import _propagate_batched
+    before = _propagate_batched._cache_size()
     out = uj.propagate(tank, random_plans(rng, 16), times)
     out.cov.block_until_ready()
-    assert _propagate_flat._cache_size() == before
+    assert _propagate_batched._cache_size() == before
 
 
 def test_invalid_values_under_jit_are_flagged(tank, paper):

@@ -115,8 +115,6 @@ def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings
     idx = jnp.clip(jnp.searchsorted(ends, ts, side="left"), 0, num - 1)
     tau = jnp.clip(ts - starts[idx], 0.0, durations[idx])
     same = jnp.concatenate([jnp.zeros((1,), bool), idx[1:] == idx[:-1]])
-    since_prev = jnp.concatenate([ts[:1], ts[1:] - ts[:-1]])
-    step = jnp.where(same, jnp.minimum(since_prev, tau), tau)
     if uniform:
         # Evenly spaced times: every step inside a maneuver has the same length, so two
         # operators per maneuver serve all K times (one for the spacing, one for the
@@ -129,6 +127,8 @@ def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings
         phi_k, g_k, q_k = (_take(x, pick) for x in both[:3])
         ok_step = both[3]
     else:
+        since_prev = jnp.concatenate([ts[:1], ts[1:] - ts[:-1]])
+        step = jnp.where(same, jnp.minimum(since_prev, tau), tau)
         phi_k, g_k, q_k, ok_step = transition(a0[idx], d[idx], w, step, s_step)
 
     def along(carry, op):
@@ -309,18 +309,26 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
     else:
         raise ValueError(f"squarings must be a non-negative int or None, got {squarings!r}")
 
-    m = plan.num_maneuvers
+    return _propagate_batched(vehicle, plan.velocities, plan.durations, times, mean0, cov0,
+                              squarings=squarings, batch=batch, dtype=jnp.dtype(dtype),
+                              uniform=uniform)
+
+
+@functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "uniform"))
+def _propagate_batched(vehicle, velocities, durations, times, mean0, cov0, *, squarings,
+                       batch, dtype, uniform):
+    """Broadcast everything to ``batch``, flatten it, run the vmapped core, unflatten.
+    All inside one jit, so that a call costs one dispatch whatever the batch shape."""
     size = int(np.prod(batch, dtype=np.int64))
-    flat = lambda x, tail: jnp.broadcast_to(x.astype(dtype), batch + tail).reshape(  # noqa: E731
-        (size,) + tail)
-    vel = flat(plan.velocities, (m, 3))
-    dur = flat(plan.durations, (m,))
-    ts = flat(times, (num_times,))
-    m0 = flat(mean0, (6,))
-    c0 = flat(cov0, (6, 6))
-    vehicle_batched = bool(vehicle_batch)
+
+    def flat(x, tail):
+        return jnp.broadcast_to(x.astype(dtype), batch + tail).reshape((size,) + tail)
+
+    m = velocities.shape[-2]
+    vehicle_batched = vehicle.damping.ndim > 2
     if vehicle_batched:
         vehicle = jax.tree_util.tree_map(lambda x: flat(x, x.shape[-2:]), vehicle)
-    out = _propagate_flat(vehicle, vel, dur, ts, m0, c0, squarings, vehicle_batched,
-                          uniform)
+    out = _propagate_flat(vehicle, flat(velocities, (m, 3)), flat(durations, (m,)),
+                          flat(times, times.shape[-1:]), flat(mean0, (6,)),
+                          flat(cov0, (6, 6)), squarings, vehicle_batched, uniform)
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), out)
