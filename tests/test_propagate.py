@@ -225,3 +225,23 @@ def test_uniform_grid_path_equals_general_path(tank):
     out = uj.propagate(tank, uj.Plan(vel[0], dur[0]), times[0])
     m_ref, c_ref = ode_moments(tank, vel[0], dur[0], times[0])
     assert rel_err(out.cov, c_ref) < 1e-8 and rel_err(out.mean, m_ref) < 1e-8
+
+
+def test_batched_vehicles_broadcast_against_plans(tank, paper):
+    """A Vehicle with a leading axis (e.g. one per quadrature node) pairs with the plan
+    batch; each slice equals its own unbatched call."""
+    noises = np.stack([1e-3 * np.eye(3), 4e-3 * np.eye(3)])
+    vehicles = uj.Vehicle(
+        np.broadcast_to(tank.damping, (2, 3, 3)), np.broadcast_to(tank.input_matrix, (2, 3, 2)),
+        noises, np.broadcast_to(tank.gains, (2, 2, 6)),
+        np.broadcast_to(tank.feedforward_inverse, (2, 2, 3)))
+    times = np.linspace(0, 30, 7)
+    out = uj.propagate(vehicles, paper, times)
+    assert out.cov.shape == (2, 7, 6, 6)
+    for i in range(2):
+        one = uj.Vehicle(tank.damping, tank.input_matrix, noises[i], tank.gains,
+                         tank.feedforward_inverse)
+        ref = uj.propagate(one, paper, times)
+        np.testing.assert_allclose(np.asarray(out.cov[i]), np.asarray(ref.cov), atol=1e-16)
+    # Doubling the noise intensity scales the covariance by 4 from zero initial moments.
+    assert rel_err(out.cov[1], 4 * np.asarray(out.cov[0])) < 1e-12
