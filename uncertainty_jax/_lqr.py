@@ -10,11 +10,13 @@ from . import _checks
 from ._linalg import solve_lyapunov
 
 # The matrix-sign iteration with determinant scaling converges quadratically once it
-# is in its basin; 60 steps are far more than the Hamiltonians of this library need
-# (about 10-15), and a converged iterate is a fixed point, so extra steps are harmless.
-_SIGN_STEPS = 60
-# Newton-Kleinman steps that polish the sign-function solution to working precision.
-_NEWTON_STEPS = 3
+# is in its basin. On the towing-tank Hamiltonians, with b̂ perturbed by up to ±66 %
+# (the Fig. 4 quadrature nodes), it reaches 1e-10 in at most 7 steps; 20 leave a wide
+# margin, and a converged iterate is a fixed point, so extra steps are harmless.
+_SIGN_STEPS = 20
+# Newton-Kleinman steps (quadratic) that polish the sign-function solution to working
+# precision.
+_NEWTON_STEPS = 2
 
 
 def local_open_loop(damping, input_matrix, velocity):
@@ -55,9 +57,11 @@ def _care_solve(a, b, q, r):
     eye2 = jnp.eye(2 * n, dtype=dtype)
 
     def sign_step(_, z):
-        zi = jnp.linalg.inv(z)
-        # Determinant scaling |det z|^(-1/2n) (Byers 1987) speeds up the first steps.
-        _, logdet = jnp.linalg.slogdet(z)
+        # One LU gives both the inverse and the determinant scaling |det z|^(-1/2n)
+        # (Byers 1987), which speeds up the first steps.
+        lu, piv = jax.scipy.linalg.lu_factor(z)
+        zi = jax.scipy.linalg.lu_solve((lu, piv), eye2)
+        logdet = jnp.sum(jnp.log(jnp.abs(jnp.diagonal(lu))))
         c = jnp.exp(-logdet / (2 * n))
         c = jnp.where(jnp.isfinite(c), c, 1.0)
         return 0.5 * (c * z + zi / c)
