@@ -5,7 +5,15 @@ from ._plan import Plan as Plan
 from ._plan import paper_plan as paper_plan
 from ._propagate import Moments as Moments
 from ._propagate import propagate as propagate
+from ._quadrature import gauss_hermite as gauss_hermite
+from ._quadrature import monte_carlo as monte_carlo
+from ._quadrature import normal_nodes as normal_nodes
+from ._quadrature import sparse_grid as sparse_grid
+from ._quadrature import unscented as unscented
+from ._uncertain import UncertainMoments as UncertainMoments
+from ._uncertain import propagate_uncertain as propagate_uncertain
 from ._vehicle import Vehicle as Vehicle
 from ._vehicle import towing_tank as towing_tank
+from ._vehicle import towing_tank_estimated as towing_tank_estimated
 
 __version__ = "0.1.0"

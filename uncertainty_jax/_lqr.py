@@ -13,10 +13,11 @@ from ._linalg import solve_lyapunov
 # is in its basin. On the towing-tank Hamiltonians, with b̂ perturbed by up to ±66 %
 # (the Fig. 4 quadrature nodes), it reaches 1e-10 in at most 7 steps; 20 leave a wide
 # margin, and a converged iterate is a fixed point, so extra steps are harmless.
-_SIGN_STEPS = 20
-# Newton-Kleinman steps (quadratic) that polish the sign-function solution to working
-# precision.
-_NEWTON_STEPS = 2
+_SIGN_STEPS = 16
+# One Newton-Kleinman step (quadratic) polishes the sign-function solution: on 40 random
+# systems the gain error against control.lqr drops from 7e-9 to 7e-12 relative. Each
+# step is a 36x36 Kronecker solve, the dearest part of the design under vmap.
+_NEWTON_STEPS = 1
 
 
 def local_open_loop(damping, input_matrix, velocity):

@@ -96,3 +96,26 @@ def towing_tank(noise=None) -> Vehicle:
     gains = design_gains(a, b, jnp.eye(6), 0.01 * jnp.eye(2), jnp.asarray([0.3, 0.0, 0.0]))
     b_inv = jnp.asarray([[1.0 / 0.0636, 0.0, 0.0], [0.0, 0.0, -1.0 / 0.156]])
     return Vehicle(a, b, noise, gains, b_inv)
+
+
+def towing_tank_estimated(node, relative_std=0.2, noise=1e-5) -> Vehicle:
+    """The towing-tank vehicle with its controller designed on an estimated plant (Fig. 4).
+
+    The three nonzero entries of b̂ are ``b_ij (1 + relative_std · node_k)``, so a
+    standard-normal ``node`` (shape (3,)) gives ``b̂_ij ~ N(b_ij, (relative_std · b_ij)²)``
+    as in §V. The controller (LQR gains, ``b̂_inv``) is designed on (a, b̂); the true plant
+    stays (a, b). ``noise`` is ``W_ν = noise · I₃`` (10⁻⁵ in Fig. 4).
+
+    Written in JAX, for use as ``make_vehicle`` in :func:`propagate_uncertain`.
+    """
+    node = jnp.asarray(node)
+    a = jnp.diag(jnp.asarray([-0.0357, -0.3, -0.286], node.dtype))
+    b = jnp.asarray([[0.0636, 0.0], [0.0, 0.05], [0.0, -0.156]], node.dtype)
+    scale = 1.0 + relative_std * node
+    b_hat = b.at[0, 0].multiply(scale[0]).at[1, 1].multiply(scale[1]).at[2, 1].multiply(scale[2])
+    gains = design_gains(a, b_hat, jnp.eye(6, dtype=node.dtype),
+                         0.01 * jnp.eye(2, dtype=node.dtype),
+                         jnp.asarray([0.3, 0.0, 0.0], node.dtype))
+    b_inv = jnp.zeros((2, 3), node.dtype).at[0, 0].set(1.0 / b_hat[0, 0]).at[1, 2].set(
+        1.0 / b_hat[2, 1])
+    return Vehicle(a, b, noise * jnp.eye(3, dtype=node.dtype), gains, b_inv)
