@@ -44,3 +44,18 @@ def test_throughput_benchmark_quick(tmp_path):
     data = json.loads(out.read_text())
     assert data["dtype"] == "float64" and data["results"]
     assert data["scipy_max_rel_cov_diff"] < 1e-10
+
+
+@pytest.mark.slow
+def test_paper_fig4_benchmark_quick(tmp_path):
+    out = tmp_path / "f.json"
+    png = tmp_path / "f.png"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "paper_fig4.py"), "--quick",
+                           "--out", str(out), "--png", str(png)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    data = json.loads(out.read_text())
+    # The Python loop (control.lqr + scipy) and propagate_uncertain agree on the answer.
+    ours = [r for r in data["rules"] if r["rule"] == "gauss_hermite" and r["param"] == 2][0]
+    assert abs(data["python_loop"]["std"] - ours["std"]) < 1e-9 * ours["std"]
+    assert png.stat().st_size > 10_000
