@@ -75,3 +75,26 @@ def check_symmetric_psd(x, name: str, *, definite: bool = False) -> None:
         raise ValueError(
             f"{name} must be positive semi-definite (smallest eigenvalue {lam_min:.3g})"
         )
+
+
+def register_validated_pytree(cls, fields):
+    """Register a frozen dataclass whose ``__post_init__`` validates user input as a pytree.
+
+    Flattening yields ``fields`` as leaves. Unflattening bypasses ``__init__``: JAX
+    rebuilds containers from leaves it produced itself (tracers, placeholders, results of
+    a jitted function), which need no second validation.
+    """
+
+    def flatten(obj):
+        children = tuple(getattr(obj, f) for f in fields)
+        keys = tuple(jax.tree_util.GetAttrKey(f) for f in fields)
+        return tuple(zip(keys, children)), None
+
+    def unflatten(_, children):
+        obj = object.__new__(cls)
+        for name, value in zip(fields, children):
+            object.__setattr__(obj, name, value)
+        return obj
+
+    jax.tree_util.register_pytree_with_keys(cls, flatten, unflatten)
+    return cls

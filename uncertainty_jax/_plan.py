@@ -12,9 +12,7 @@ import numpy as np
 from . import _checks
 
 
-@functools.partial(
-    jax.tree_util.register_dataclass, data_fields=["velocities", "durations"], meta_fields=[]
-)
+@functools.partial(_checks.register_validated_pytree, fields=["velocities", "durations"])
 @dataclasses.dataclass(frozen=True)
 class Plan:
     """A sequence of constant-velocity (trim) maneuvers; leading axes batch plans.

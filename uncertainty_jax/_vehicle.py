@@ -14,7 +14,7 @@ from ._lqr import design_gains
 _FIELDS = ["damping", "input_matrix", "noise", "gains", "feedforward_inverse", "model_damping"]
 
 
-@functools.partial(jax.tree_util.register_dataclass, data_fields=_FIELDS, meta_fields=[])
+@functools.partial(_checks.register_validated_pytree, fields=_FIELDS)
 @dataclasses.dataclass(frozen=True)
 class Vehicle:
     """A planar vehicle under linear full-state feedback (paper §II).
@@ -48,8 +48,7 @@ class Vehicle:
         values = [getattr(self, f) for f in _FIELDS[:-1]]
         if self.model_damping is None:
             object.__setattr__(self, "model_damping", self.damping)
-        # JAX rebuilds pytrees with placeholder leaves (None, object(), in_axes ints) while
-        # transforming; only real numeric inputs are converted and checked.
+        # Only numeric inputs are converted and checked (JAX's own rebuilds bypass this).
         if not all(_checks.is_arraylike(v) and not isinstance(v, int) for v in values):
             return
         cvt = functools.partial(_checks.as_float_array, batch=True)
