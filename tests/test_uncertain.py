@@ -153,3 +153,16 @@ def test_bad_input():
         uj.propagate_uncertain(lambda z: z, nodes, weights, plan, [1.0])
     with pytest.raises(TypeError, match="make_vehicle must be callable"):
         uj.propagate_uncertain(3, nodes, weights, plan, [1.0])
+
+
+def test_float32_runs_and_agrees():
+    nodes, weights = uj.gauss_hermite(3, 3)
+    ref = uj.propagate_uncertain(uj.towing_tank_estimated, nodes, weights, uj.paper_plan(),
+                                 [30.0])
+    plan32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), uj.paper_plan())
+    out = uj.propagate_uncertain(uj.towing_tank_estimated, nodes.astype(jnp.float32),
+                                 weights.astype(jnp.float32), plan32,
+                                 np.array([30.0], np.float32))
+    assert out.cov.dtype == jnp.float32 and bool(out.valid)
+    std, std_ref = float(out.cross_track_std[0]), float(ref.cross_track_std[0])
+    assert abs(std - std_ref) < 1e-3 * std_ref
