@@ -13,16 +13,14 @@ import numpy as np
 from . import _checks
 from ._dynamics import error_dynamics
 from ._linalg import mm
-from ._propagate import propagate
+from ._propagate import _MOMENT_FIELDS, Moments, propagate
 from ._vehicle import Vehicle
 
-_FIELDS = ["mean", "cov", "mean_global", "cov_global", "reference", "valid", "stable"]
-
-
-@functools.partial(jax.tree_util.register_dataclass, data_fields=_FIELDS, meta_fields=[])
+@functools.partial(jax.tree_util.register_dataclass,
+                   data_fields=_MOMENT_FIELDS + ["stable"], meta_fields=[])
 @dataclasses.dataclass(frozen=True)
-class UncertainMoments:
-    """Moments averaged over parameter nodes; the fields of :class:`Moments`, plus
+class UncertainMoments(Moments):
+    """Moments averaged over parameter nodes: the fields of :class:`Moments`, plus
     ``stable`` (N, ...): whether each node's closed loop is Hurwitz on every maneuver.
 
     ``valid`` (...) is False where any node was invalid **or unstable**: an unstable
@@ -30,17 +28,7 @@ class UncertainMoments:
     silently. The moments are still the full weighted aggregate.
     """
 
-    mean: jax.Array
-    cov: jax.Array
-    mean_global: jax.Array
-    cov_global: jax.Array
-    reference: jax.Array
-    valid: jax.Array
     stable: jax.Array
-
-    @property
-    def cross_track_std(self) -> jax.Array:
-        return jnp.sqrt(jnp.maximum(self.cov[..., 4, 4], 0.0))
 
 
 def _total(weights, mean, cov):
