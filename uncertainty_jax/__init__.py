@@ -1,6 +1,8 @@
 """Analytic path-following error statistics for planar vehicles (Greytak & Hover, 2009)."""
 
 from ._lqr import design_gains as design_gains
+from ._montecarlo import Samples as Samples
+from ._montecarlo import simulate as simulate
 from ._plan import Plan as Plan
 from ._plan import paper_plan as paper_plan
 from ._propagate import Moments as Moments
