@@ -59,3 +59,16 @@ def test_paper_fig4_benchmark_quick(tmp_path):
     ours = [r for r in data["rules"] if r["rule"] == "gauss_hermite" and r["param"] == 2][0]
     assert abs(data["python_loop"]["std"] - ours["std"]) < 1e-9 * ours["std"]
     assert png.stat().st_size > 10_000
+
+
+def test_readme_python_examples_run():
+    """Every ```python block of the README runs as written, in order, in one namespace."""
+    import re
+
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert blocks
+    code = "\n".join(blocks)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
