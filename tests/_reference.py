@@ -115,3 +115,91 @@ def expm_loop_final(vehicle, velocities, durations, mean0=None, cov0=None):
         if j + 1 < len(durations):
             mean = mean - _jump(vel, velocities[j + 1])
     return mean, cov
+
+
+def _seg_intersect(p0, p1, a, b):
+    """Closed-segment intersection of pieces p0→p1 (S, 2) with the edge a→b (2,)."""
+    def orient(o, x, y):
+        return (x[..., 0] - o[..., 0]) * (y[..., 1] - o[..., 1]) \
+            - (x[..., 1] - o[..., 1]) * (y[..., 0] - o[..., 0])
+    o1, o2 = orient(a, b, p0), orient(a, b, p1)
+    o3, o4 = orient(p0, p1, a), orient(p0, p1, b)
+    return (o1 * o2 <= 0) & (o3 * o4 <= 0)
+
+
+def linear_pass_mc(vehicle, velocities, durations, obstacles, num_samples, dt, seed,
+                   chunk=20000):
+    """Monte Carlo of the **linearised** error SDE (40), discretised exactly per step
+    (scipy expm / Van Loan), mapped to the global plane with the exact reference pose
+    (integrated here by its own closed form), counting paths that touch an obstacle
+    between steps. ``obstacles``: list of ("segment", a, b) or ("polygon", V×2 CCW or
+    CW). Returns (fraction passing, its standard error)."""
+    rng = np.random.default_rng(seed)
+    velocities = np.asarray(velocities, float)
+    durations = np.asarray(durations, float)
+    steps = []  # (phi, g, root, nu_r, jump-after) per step
+    pose = np.zeros(3)
+    poses = [pose.copy()]
+    for j, (vel, dur) in enumerate(zip(velocities, durations)):
+        if dur <= 0:
+            continue
+        n = max(1, int(np.ceil(dur / dt - 1e-9)))
+        h = dur / n
+        a0, d, w = a0_d_w(vehicle, vel)
+        phi, g, q = expm_step(a0, d, w, h)
+        lam, vec = np.linalg.eigh(q)
+        root = vec * np.sqrt(np.maximum(lam, 0.0))
+        u, v, r = vel
+        for i in range(n):
+            # Exact arc over h from the current pose.
+            if abs(r) > 1e-12:
+                dx = (u * np.sin(r * h) - v * (1 - np.cos(r * h))) / r
+                dy = (u * (1 - np.cos(r * h)) + v * np.sin(r * h)) / r
+            else:
+                dx, dy = u * h, v * h
+            c, s = np.cos(pose[2]), np.sin(pose[2])
+            pose = pose + np.array([c * dx - s * dy, s * dx + c * dy, r * h])
+            poses.append(pose.copy())
+            jump = (i == n - 1) and j + 1 < len(durations)
+            nxt = velocities[j + 1] if jump else vel
+            steps.append((phi, g, root, np.concatenate([nxt - vel, np.zeros(3)]) if jump
+                          else np.zeros(6)))
+    poses = np.array(poses)
+    segs = []
+    for ob in obstacles:
+        if ob[0] == "segment":
+            segs.append((np.asarray(ob[1], float), np.asarray(ob[2], float)))
+        else:
+            verts = np.asarray(ob[1], float)
+            for k in range(len(verts)):
+                segs.append((verts[k], verts[(k + 1) % len(verts)]))
+    passed = 0
+    for start in range(0, num_samples, chunk):
+        s_n = min(chunk, num_samples - start)
+        e = np.zeros((s_n, 6))
+        hit = np.zeros(s_n, bool)
+
+        def position(e, k):
+            c, s = np.cos(poses[k, 2]), np.sin(poses[k, 2])
+            x, y = e[:, 3], e[:, 4]
+            return poses[k, :2] + np.stack([c * x - s * y, s * x + c * y], -1)
+
+        p_prev = position(e, 0)
+        for ob in obstacles:  # a start inside a polygon is a hit
+            if ob[0] == "polygon":
+                verts = np.asarray(ob[1], float)
+                cr = [(verts[(k + 1) % len(verts)] - verts[k]) for k in range(len(verts))]
+                sides = np.stack([c_[0] * (p_prev[:, 1] - verts[k][1])
+                                  - c_[1] * (p_prev[:, 0] - verts[k][0])
+                                  for k, c_ in enumerate(cr)], -1)
+                hit |= np.all(sides >= 0, -1) | np.all(sides <= 0, -1)
+        for k, (phi, g, root, jump) in enumerate(steps):
+            e = e @ phi.T + g + rng.standard_normal((s_n, 6)) @ root.T
+            p = position(e, k + 1)
+            for a, b in segs:
+                hit |= _seg_intersect(p_prev, p, a, b)
+            e = e - jump
+            p_prev = p
+        passed += int(np.sum(~hit))
+    frac = passed / num_samples
+    return frac, np.sqrt(max(frac * (1 - frac), 1.0 / num_samples) / num_samples)

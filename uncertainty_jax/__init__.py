@@ -3,6 +3,8 @@
 from ._lqr import design_gains as design_gains
 from ._montecarlo import Samples as Samples
 from ._montecarlo import simulate as simulate
+from ._obstacles import Polygon as Polygon
+from ._obstacles import Segment as Segment
 from ._plan import Plan as Plan
 from ._plan import paper_plan as paper_plan
 from ._propagate import Moments as Moments
@@ -12,6 +14,7 @@ from ._quadrature import monte_carlo as monte_carlo
 from ._quadrature import normal_nodes as normal_nodes
 from ._quadrature import sparse_grid as sparse_grid
 from ._quadrature import unscented as unscented
+from ._risk import pass_probability as pass_probability
 from ._uncertain import UncertainMoments as UncertainMoments
 from ._uncertain import propagate_uncertain as propagate_uncertain
 from ._vehicle import Vehicle as Vehicle

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
+from ._obstacles import polyline_hits
 from ._plan import Plan, arc, compose, rotation, start_poses
 from ._vehicle import Vehicle
 
@@ -27,6 +28,16 @@ class Samples:
 
     local: jax.Array
     pose: jax.Array
+
+    def pass_fraction(self, obstacles) -> jax.Array:
+        """Fraction of the simulated paths that touch no obstacle: the Monte Carlo
+        counterpart of :func:`pass_probability`.
+
+        Each path is the polyline through its poses at the simulated ``times`` (so
+        simulate on a fine grid, e.g. every ``dt``), checked with the same edge geometry
+        as the analytic estimators; a path starting inside a polygon touches it.
+        """
+        return 1.0 - jnp.mean(polyline_hits(self.pose[..., :2], obstacles))
 
 
 def _schedule(durations, times, dt):

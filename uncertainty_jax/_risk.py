@@ -1,0 +1,459 @@
+"""Probability that the path touches no obstacle over the whole plan.
+
+The linearised model makes the vehicle's global position a Gaussian process
+``p(t) = r(t) + J(ψ_r) e_xy(t)`` (23), and, because the position rows of (25) carry no
+noise, it is mean-square differentiable with
+
+    ṗ = J(ψ_r) [ν_r + ν_e + ψ_e (−v_r, u_r)]_xy                       (from (2), (29))
+
+so at each time ``(p, ṗ)`` is jointly Gaussian, with mean and covariance linear in the
+moments ``ē₀, Σ₀`` of :func:`propagate`.
+
+Estimators (``estimator=``):
+
+- ``"marginal"``: ``1 − max_t P(p(t) ∈ region)``, the worst instant alone. An upper
+  bound on ``P_pass`` for polygons; it ignores that a path can cross and come back.
+- ``"union"``: ``1 − Σ_t P(p(t) ∈ region)`` over the time grid: Boole's inequality, a
+  lower bound that degrades as the grid is refined, since neighbouring instants are
+  almost the same event.
+- ``"rice"`` (default): Rice's formula for the expected number of crossings of an edge
+  (S. O. Rice, *Mathematical analysis of random noise*, Bell Syst. Tech. J. 24, 1945;
+  H. Cramér & M. R. Leadbetter, *Stationary and Related Stochastic Processes*, 1967,
+  ch. 10, for the non-stationary form), counted in one direction only — into a polygon,
+  or away from the side of a segment the mean path is on — and within the edge's span:
+
+      ν = Σ_edges ∫ f_{s(t)}(0) E[(κ ṡ)⁺ 1{τ(t) ∈ [0, L]} | s(t) = 0] dt
+
+  with ``s`` the signed distance to the edge's line and ``τ`` the position along it.
+  Crossings are then taken as a Poisson stream (the classical out-crossing
+  approximation of structural reliability; e.g. O. Ditlevsen & H. O. Madsen,
+  *Structural Reliability Methods*, 1996, ch. 15):
+  ``P_pass = (1 − P(start inside)) · exp(−ν)``. Exact as ``ν → 0``; it overstates
+  ``P_pass`` when crossings are near-certain (a mean path straight through an obstacle
+  gives ``exp(−1)``), so it is capped by the marginal estimate, a valid upper bound.
+
+``benchmarks/pass_accuracy.py`` measures all three against Monte Carlo of the
+linearised model; the table is in ``benchmarks/README.md``.
+
+**Regions for the per-time estimators.** A polygon's region is the polygon. A segment
+has no area; its region is the square behind it (side = its length) as seen from the
+mean path. The side of a segment changes only where the mean path passes it outside its
+span (around an end), so a mean path that crosses a wall stays "in front" of it, and
+the crossing is counted.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import log_ndtr, ndtr, ndtri
+
+from . import _checks
+from ._obstacles import Polygon, Segment, check_obstacles, edges
+from ._plan import Plan
+from ._propagate import _host_squarings, _propagate_batched
+from ._transition import DEFAULT_SQUARINGS
+from ._vehicle import Vehicle
+
+ESTIMATORS = ("rice", "poisson", "marginal", "union")
+_TAU_NODES = 8     # Gauss-Legendre nodes over the edge span (in probability space)
+_CHORD_NODES = 12  # Gauss-Legendre nodes per piece of a region's whitened extent
+_CLIP = 36.0       # standard deviations at which far tails are clipped
+_RESOLVED = 1e-6   # below this P(outside), the per-time estimators use the exit bound
+
+
+def _leggauss01(n):
+    x, w = np.polynomial.legendre.leggauss(n)
+    return 0.5 * (x + 1.0), 0.5 * w
+
+
+def _log1mexp(x):
+    """log(1 − eˣ) for x < 0, accurate at both ends (Mächler 2012)."""
+    x = jnp.minimum(x, -1e-300)
+    return jnp.where(x > -0.6931471805599453, jnp.log(-jnp.expm1(x)),
+                     jnp.log1p(-jnp.exp(jnp.minimum(x, -0.6931471805599453))))
+
+
+def _log_ndtr_diff(a, b):
+    """log(Φ(b) − Φ(a)) for a <= b, computed in the lower tail (reflected if needed)."""
+    flip = a + b > 0
+    lo, hi = jnp.where(flip, -b, a), jnp.where(flip, -a, b)
+    lhi = log_ndtr(hi)
+    return lhi + _log1mexp(log_ndtr(lo) - lhi)
+
+
+def _log_h(z):
+    """log E[(X + z)⁺] for X ~ N(0, 1), i.e. log(φ(z) + zΦ(z)); asymptotic below −8."""
+    zd = jnp.maximum(z, -8.0)
+    direct = jnp.log(jnp.exp(-0.5 * zd**2) / np.sqrt(2 * np.pi) + zd * ndtr(zd))
+    za = jnp.minimum(z, -8.0)
+    iz2 = 1.0 / za**2
+    series = iz2 * (1.0 - 3.0 * iz2 * (1.0 - 5.0 * iz2 * (1.0 - 7.0 * iz2)))
+    asym = -0.5 * za**2 - 0.5 * np.log(2 * np.pi) + jnp.log(series)
+    return jnp.where(z > -8.0, direct, asym)
+
+
+def _position_moments(mean, cov, reference, nu_r, jitter):
+    """Mean (K, 4) and covariance (K, 4, 4) of ``(p, ṗ)`` in the global frame."""
+    c, s = jnp.cos(reference[:, 2]), jnp.sin(reference[:, 2])
+    rot = jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)  # (K, 2, 2)
+    zero = jnp.zeros_like(c)
+    one = jnp.ones_like(c)
+    u_r, v_r = nu_r[:, 0], nu_r[:, 1]
+    # Local selectors: position = e[3:5]; velocity = ν_e[:2] + ψ_e (−v_r, u_r).
+    sel_p = jnp.stack([jnp.stack([zero, zero, zero, one, zero, zero], -1),
+                       jnp.stack([zero, zero, zero, zero, one, zero], -1)], -2)
+    sel_v = jnp.stack([jnp.stack([one, zero, zero, zero, zero, -v_r], -1),
+                       jnp.stack([zero, one, zero, zero, zero, u_r], -1)], -2)
+    h = jnp.concatenate([rot @ sel_p, rot @ sel_v], axis=-2)  # (K, 4, 6)
+    m = jnp.concatenate([reference[:, :2], (rot @ nu_r[:, :2, None])[..., 0]], -1)
+    m = m + (h @ mean[..., None])[..., 0]
+    p = h @ cov @ jnp.swapaxes(h, -1, -2)
+    p = 0.5 * (p + jnp.swapaxes(p, -1, -2)) + jitter * jnp.eye(4, dtype=p.dtype)
+    return m, p
+
+
+def _log_crossing_rate(m, p, a, u, n, length, kappa):
+    """log of the Rice intensity of crossings of one edge, per time: (K,).
+
+    ``m`` (K, 4), ``p`` (K, 4, 4): moments of ``(p, ṗ)``; the edge ``a``, ``u``, ``n``
+    (2,), ``length``; ``kappa`` (K,) = ±1, the counted sign of ``ṡ = n·ṗ``.
+    """
+    zeros = jnp.zeros_like(n)
+    rows = jnp.stack([jnp.concatenate([n, zeros]), jnp.concatenate([u, zeros]),
+                      jnp.concatenate([zeros, n])])  # s, τ, ṡ
+    mu = m @ rows.T - jnp.concatenate([rows[:2, :2] @ a, jnp.zeros((1,), a.dtype)])
+    c = rows @ p @ rows.T  # (K, 3, 3)
+    vs = c[:, 0, 0]
+    log_density = -0.5 * mu[:, 0] ** 2 / vs - 0.5 * jnp.log(2 * np.pi * vs)
+    # Condition (τ, ṡ) on s = 0.
+    gain = c[:, 1:, 0] / vs[:, None]
+    m2 = mu[:, 1:] - gain * mu[:, :1]
+    c2 = c[:, 1:, 1:] - gain[:, :, None] * c[:, None, 0, 1:]
+    vt = jnp.maximum(c2[:, 0, 0], 1e-300)
+    st = jnp.sqrt(vt)
+    lo_z, hi_z = -m2[:, 0] / st, (length - m2[:, 0]) / st
+    log_mass = _log_ndtr_diff(lo_z, hi_z)
+    # Nodes spread by probability over the part of the span the point can reach.
+    flip = lo_z + hi_z > 0
+    lo, hi = jnp.where(flip, -hi_z, lo_z), jnp.where(flip, -lo_z, hi_z)
+    lo, hi = jnp.clip(lo, -_CLIP, _CLIP), jnp.clip(hi, -_CLIP, _CLIP)
+    x, w = _leggauss01(_TAU_NODES)
+    plo, phi = ndtr(lo), ndtr(hi)
+    zeta = ndtri(jnp.clip(plo[:, None] + (phi - plo)[:, None] * x,
+                          jnp.finfo(m.dtype).tiny, 1.0 - jnp.finfo(m.dtype).epsneg))
+    zeta = jnp.where(flip[:, None], -zeta, zeta)
+    # ṡ | (s = 0, τ): Gaussian, linear in ζ = (τ − m_τ)/σ_τ.
+    md = m2[:, 1:] + (c2[:, 0, 1] / st)[:, None] * zeta
+    vd = jnp.maximum(c2[:, 1, 1] - c2[:, 0, 1] ** 2 / vt, 1e-300)
+    sd = jnp.sqrt(vd)[:, None]
+    log_e = jnp.log(sd) + _log_h(kappa[:, None] * md / sd)
+    log_avg = jax.scipy.special.logsumexp(log_e + jnp.log(w), axis=-1)
+    return log_density + log_mass + log_avg
+
+
+def _region_probability(m, p, vertices):
+    """P(p ∈ convex polygon) for p ~ N(m, P), and log P(p ∉ polygon): (K,) each.
+    ``vertices`` (K, V, 2), CCW.
+
+    Exact up to quadrature: in whitened coordinates ``z = L⁻¹(p − m)`` the polygon is
+    still convex and CCW, its vertical chords are Φ-differences, and the integral over
+    ``z₁`` is split at the vertices so that each piece is smooth (Gauss-Legendre).
+    """
+    l11 = jnp.sqrt(p[:, 0, 0])
+    l21 = p[:, 1, 0] / l11
+    l22 = jnp.sqrt(jnp.maximum(p[:, 1, 1] - l21**2, 1e-300))
+    d = vertices - m[:, None, :]
+    z1 = d[..., 0] / l11[:, None]
+    z2 = (d[..., 1] - l21[:, None] * z1) / l22[:, None]
+    e1 = jnp.roll(z1, -1, axis=-1) - z1
+    e2 = jnp.roll(z2, -1, axis=-1) - z2
+    # Integrate over u = Φ(z₁), split at the vertices: exact for a constant chord.
+    brk = ndtr(jnp.sort(z1, axis=-1))
+    x, w = _leggauss01(_CHORD_NODES)
+    width = brk[:, 1:] - brk[:, :-1]  # (K, V-1)
+    info = jnp.finfo(m.dtype)
+    t = ndtri(jnp.clip(brk[:, :-1, None] + width[..., None] * x, info.tiny,
+                       1.0 - info.epsneg))  # (K, V-1, n) nodes in z₁
+    # Edge k, CCW: inside is cross(e, z − v) >= 0, i.e. e1 (z₂ − v₂) >= e2 (z₁ − v₁).
+    scale = jnp.maximum(jnp.abs(e1), jnp.abs(e2))
+    steep = jnp.abs(e1) <= 1e-9 * scale  # vertical in z: bounds z₁ only (in the extent)
+    safe = jnp.where(steep, 1.0, e1)
+    line = z2[:, None, None, :] + (e2 / safe)[:, None, None, :] * (
+        t[..., None] - z1[:, None, None, :])
+    big = jnp.asarray(1e30, m.dtype)
+    is_lower = ((e1 > 0) & ~steep)[:, None, None, :]
+    is_upper = ((e1 < 0) & ~steep)[:, None, None, :]
+    lower = jnp.max(jnp.where(is_lower, line, -big), axis=-1)
+    upper = jnp.min(jnp.where(is_upper, line, big), axis=-1)
+    chord = jnp.maximum(ndtr(upper) - ndtr(lower), 0.0)
+    q = jnp.minimum(jnp.sum(width * jnp.sum(w * chord, axis=-1), axis=-1), 1.0)
+    # log P(outside). Where the quadrature resolves it, log(1 − q); deep inside, the
+    # largest half-plane exit probabilities (an upper bound, tight there), so that the
+    # gradient still points out of the region.
+    edge = jnp.roll(vertices, -1, axis=-2) - vertices
+    normal = jnp.stack([edge[..., 1], -edge[..., 0]], -1)  # outward for CCW
+    normal = normal / jnp.linalg.norm(normal, axis=-1, keepdims=True)
+    sigma = jnp.sqrt(jnp.einsum("kvi,kij,kvj->kv", normal, p, normal))
+    depth = jnp.sum(normal * (vertices - m[:, None, :]), -1) / sigma
+    exits = jax.scipy.special.logsumexp(log_ndtr(-depth), axis=-1)
+    resolved = q < 1.0 - _RESOLVED
+    log_out = jnp.where(resolved, jnp.log1p(-jnp.where(resolved, q, 0.0)), exits)
+    return q, jnp.minimum(log_out, 0.0)
+
+
+_FREE, _PENDING, _LOCKED = 0, 1, 2
+
+
+def _segment_side(m, p, a, u, n, length):
+    """The side of a segment that crossings are counted *away* from (+1: the normal's
+    side), and where the mean path has hit it; per time, not differentiated.
+
+    A state machine along the mean path ``μ_s`` (signed distance to the line):
+
+    - free: the side is the mean's side;
+    - when the mean crosses the line outside the span (around an end), the old side is
+      kept until the mean is clearly (3σ) on the new side, so that the paths sweeping
+      past the end are counted in the sweep's direction (pending);
+    - when it crosses inside the span the mean path hits the segment: the old side is
+      kept, and the segment's region counts for the worst-instant cap (locked), until
+      the mean comes back.
+    """
+    rel = m[:, :2] - a
+    s = rel @ n
+    tau = rel @ u
+    sigma = jnp.sqrt(jnp.einsum("i,kij,j->k", n, p[:, :2, :2], n))
+    clear = jnp.abs(s) >= 3.0 * sigma
+    sign = jnp.where(s >= 0, 1.0, -1.0)
+    outside = (tau < 0) | (tau > length)
+
+    def step(carry, x):
+        side, mode, prev = carry
+        sign_k, clear_k, outside_k = x
+        crossed = sign_k != prev
+        away = crossed & (sign_k != side)
+        back = sign_k == side
+        new_mode = jnp.where(away, jnp.where(outside_k, _PENDING, _LOCKED), mode)
+        new_mode = jnp.where((mode != _FREE) & back, _FREE, new_mode)
+        settle = (new_mode == _PENDING) & clear_k & (sign_k != side)
+        new_mode = jnp.where(settle, _FREE, new_mode)
+        new_side = jnp.where(new_mode == _FREE, sign_k, side)
+        return (new_side, new_mode, sign_k), (new_side, new_mode)
+
+    init = (sign[0], jnp.asarray(_FREE), sign[0])
+    _, (side, mode) = jax.lax.scan(step, init, (sign, clear, outside))
+    return jax.lax.stop_gradient(side.astype(m.dtype)), mode
+
+
+def _end_entries(m, p, a, u, n, length, side):
+    """log rates of paths entering the strip behind a segment through its two end
+    lines (without touching it): such a path is behind the wall, and its next crossing
+    of the segment, back towards the front, is a first one. Counting these entries bounds
+    that case from above. Returns two (K,) arrays."""
+    reach = 1e6 * (length + 1.0)  # the strip behind, in effect a half-line
+    out = []
+    for point, kappa in ((a, 1.0), (a + length * u, -1.0)):
+        kap = jnp.full(side.shape, kappa, m.dtype)
+        rates = [_log_crossing_rate(m, p, point, sgn * n, u, reach, kap)
+                 for sgn in (-1.0, 1.0)]  # behind = −side·n
+        out.append(jnp.where(side > 0, rates[0], rates[1]))
+    return out
+
+
+def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure):
+    dtype = mean.dtype
+    jitter = jnp.finfo(dtype).eps ** 1.5
+    m, p = _position_moments(mean, cov, reference, nu_r, jitter)
+    m_pos, p_pos = m[:, :2], p[:, :2, :2]
+    log_rates, region, capping, start_out = [], [], [], []
+    q0 = jnp.zeros((), dtype)
+    for ob in obstacles:
+        a, u, n, length = edges(ob)
+        if isinstance(ob, Segment):
+            side, mode = _segment_side(m, p, a[0], u[0], n[0], length[0])
+            locked = mode == _LOCKED
+            # While the mean sweeps past an end, paths passing it are not behind the wall.
+            ends = [jnp.where(mode == _PENDING, -jnp.inf, r)
+                    for r in _end_entries(m, p, a[0], u[0], n[0], length[0], side)]
+            log_rates.append([_log_crossing_rate(m, p, a[0], u[0], n[0], length[0], -side),
+                              *ends])
+            back = -side[:, None] * length[0] * n[0]  # (K, 2): from the wall, behind it
+            start, end = a[0], a[0] + length[0] * u[0]
+            plus = jnp.stack([jnp.broadcast_to(start, back.shape), start + back,
+                              end + back, jnp.broadcast_to(end, back.shape)], -2)
+            minus = jnp.stack([jnp.broadcast_to(start, back.shape),
+                               jnp.broadcast_to(end, back.shape), end + back, start + back],
+                              -2)
+            verts = jnp.where((side > 0)[:, None, None], plus, minus)
+            q, log_out = _region_probability(m_pos, p_pos, verts)
+            region.append((q, log_out))
+            # Only where the mean path has hit the segment is being behind it a sure
+            # failure: only there does the region cap the crossing estimate.
+            capping.append((jnp.where(locked, q, 0.0), jnp.where(locked, log_out, 0.0)))
+        else:
+            inward = -jnp.ones(m.shape[0], dtype)
+            log_rates.append([_log_crossing_rate(m, p, a[k], u[k], n[k], length[k], inward)
+                              for k in range(a.shape[0])])
+            verts = jnp.broadcast_to(ob.vertices, (m.shape[0],) + ob.vertices.shape)
+            q, log_out = _region_probability(m_pos, p_pos, verts)
+            region.append((q, log_out))
+            capping.append((q, log_out))
+            q0 = q0 + q[0]
+            start_out.append(log_out[0])
+    q0 = jnp.minimum(q0, 1.0)
+    q_t, log_out = _combine_regions(region)
+    if estimator == "union":
+        fail = jnp.minimum(jnp.sum(q_t), 1.0)
+        return _safe_log(fail) if log_failure else 1.0 - fail
+    if estimator == "marginal":
+        log_marginal = jnp.min(log_out)
+        return _log1mexp(log_marginal) if log_failure else jnp.exp(log_marginal)
+    log_cap = jnp.min(_combine_regions(capping)[1])  # an upper bound on log P_pass
+    log_w = jnp.log(weights)
+    log_nu = jnp.stack([jax.scipy.special.logsumexp(jnp.stack(r) + log_w)
+                        for r in log_rates])  # per obstacle
+    nu = jnp.exp(log_nu)
+    if estimator == "poisson":
+        log_pass = -jnp.sum(nu)
+    else:
+        log_pass = jnp.sum(_log_exclusive(nu))
+    if start_out:  # P(start outside every polygon)
+        ok = q0 < 1.0 - _RESOLVED
+        log_pass = log_pass + jnp.where(ok, jnp.log1p(-jnp.where(ok, q0, 0.0)),
+                                        jnp.min(jnp.stack(start_out)))
+    # The worst instant is an upper bound on P_pass: cap with it (this is what brings a
+    # mean path straight through an obstacle to P ≈ 0, with a gradient pointing out).
+    log_pass = jnp.minimum(log_pass, log_cap)
+    if not log_failure:
+        return jnp.exp(log_pass)
+    # log(1 − P): from log P where it is not tiny, else from ν and q₀ directly.
+    tiny = log_pass > -1e-8
+    direct = jnp.logaddexp(jax.scipy.special.logsumexp(log_nu), _safe_log(q0))
+    return jnp.where(tiny, direct, _log1mexp(jnp.minimum(log_pass, -1e-8)))
+
+
+def _combine_regions(region):
+    """Per time: P(p(t) in some region) (regions are taken as disjoint), and
+    log P(p(t) in none), from the exit bounds where that is below resolution."""
+    q_t = jnp.minimum(sum(q for q, _ in region), 1.0)
+    resolved = q_t < 1.0 - _RESOLVED
+    deep = jnp.min(jnp.stack([lo for _, lo in region]), axis=0)
+    return q_t, jnp.where(resolved, jnp.log1p(-jnp.where(resolved, q_t, 0.0)), deep)
+
+
+def _safe_log(x):
+    pos = x > 0
+    return jnp.where(pos, jnp.log(jnp.where(pos, x, 1.0)), -jnp.inf)
+
+
+def _log_exclusive(nu):
+    """log P(no crossing) when crossings of one obstacle are mutually exclusive, so that
+    ``P_fail = ν`` (Rice's bound, attained): ``log(1 − ν)``, continued for ``ν > 0.9``
+    by a matching exponential tail so that it stays finite, positive and decreasing."""
+    knee = 0.9
+    head = jnp.log1p(-jnp.minimum(nu, knee))
+    tail = np.log(1.0 - knee) - (nu - knee) / (1.0 - knee)
+    return jnp.where(nu <= knee, head, tail)
+
+
+@functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "num_times",
+                                             "estimator", "log_failure"))
+def _pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squarings,
+                  batch, dtype, num_times, estimator, log_failure):
+    total = jnp.broadcast_to(jnp.sum(durations.astype(dtype), -1), batch)
+    grid = jnp.linspace(0.0, 1.0, num_times, dtype=dtype)
+    times = total[..., None] * grid
+    moments = _propagate_batched(vehicle, velocities, durations, times, mean0, cov0,
+                                 squarings=squarings, batch=batch, dtype=dtype, uniform=True)
+    size = int(np.prod(batch, dtype=np.int64))
+    m = velocities.shape[-2]
+    vel = jnp.broadcast_to(velocities.astype(dtype), batch + (m, 3)).reshape(size, m, 3)
+    dur = jnp.broadcast_to(durations.astype(dtype), batch + (m,)).reshape(size, m)
+    ends = jnp.cumsum(dur, -1)
+    flat_t = times.reshape(size, num_times)
+    idx = jax.vmap(lambda e, t: jnp.searchsorted(e, t, side="left"))(ends, flat_t)
+    nu_r = jnp.take_along_axis(vel, jnp.clip(idx, 0, m - 1)[..., None], axis=1)
+    # Trapezoid weights in time.
+    step = (total.reshape(size) / (num_times - 1))[:, None]
+    trap = jnp.ones((num_times,), dtype).at[0].set(0.5).at[-1].set(0.5)
+    weights = step * trap
+    fields = [x.reshape((size,) + x.shape[len(batch):])
+              for x in (moments.mean, moments.cov, moments.reference)]
+    risk = jax.vmap(_risk_one, in_axes=(0, 0, 0, 0, 0, None, None, None))(
+        *fields, nu_r, weights, obstacles, estimator, log_failure)
+    risk = jnp.where(moments.valid.reshape(size), risk, jnp.nan)
+    return risk.reshape(batch)
+
+
+def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
+                     num_times: int = 301, initial_mean=None, initial_cov=None,
+                     log_failure: bool = False):
+    """Probability that the vehicle's path touches no obstacle over the whole plan.
+
+    The moments of :func:`propagate` on an even grid of ``num_times`` instants over each
+    plan's duration give the Gaussian position process; the estimators are described in
+    :mod:`uncertainty_jax._risk` (and in the README): ``"rice"`` (default, continuous-time
+    crossings), ``"marginal"`` (worst instant) and ``"union"`` (union bound over the
+    grid).
+
+    **Arguments:**
+
+    - ``vehicle``: a :class:`Vehicle` (its batch axes broadcast with the plan's).
+    - ``plan``: a :class:`Plan`, batch shape ``P``. The reference starts at the origin.
+    - ``obstacles``: a list of :class:`Segment` / :class:`Polygon` (global frame).
+    - ``estimator``: one of ``"rice"``, ``"marginal"``, ``"union"``.
+    - ``num_times``: grid size (>= 3) for the time integral / the instants.
+    - ``initial_mean``, ``initial_cov``: as in :func:`propagate`.
+    - ``log_failure``: return ``log(1 − P_pass)`` instead, accurate where ``P_pass ≈ 1``
+      (use it as a risk objective for tuning).
+
+    **Returns:** ``P_pass`` of shape ``P`` (NaN where the moments are invalid). A start
+    inside a polygon gives 0. Differentiable with respect to the plan (velocities and
+    durations), the vehicle and the obstacles; jittable and vmappable.
+    """
+    if not isinstance(vehicle, Vehicle):
+        raise TypeError(f"vehicle must be a uncertainty_jax.Vehicle, got {type(vehicle).__name__}")
+    if not isinstance(plan, Plan):
+        raise TypeError(f"plan must be a uncertainty_jax.Plan, got {type(plan).__name__}")
+    obstacles = check_obstacles(obstacles)
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    if isinstance(num_times, bool) or not isinstance(num_times, (int, np.integer)) \
+            or num_times < 3:
+        raise ValueError(f"num_times must be an int >= 3, got {num_times!r}")
+    dtype = jnp.result_type(vehicle.damping, vehicle.gains, plan.velocities, plan.durations,
+                            *[leaf for ob in obstacles for leaf in jax.tree.leaves(ob)])
+    mean0 = jnp.zeros((6,), dtype) if initial_mean is None else initial_mean
+    cov0 = jnp.zeros((6, 6), dtype) if initial_cov is None else initial_cov
+    mean0 = _checks.as_float_array(mean0, "initial_mean", (6,), batch=True)
+    cov0 = _checks.as_float_array(cov0, "initial_cov", (6, 6), batch=True)
+    _checks.check_finite(mean0, "initial_mean")
+    _checks.check_symmetric_psd(cov0, "initial_cov")
+    vehicle_batch = tuple(vehicle.damping.shape[:-2])
+    try:
+        batch = tuple(np.broadcast_shapes(plan.batch_shape, mean0.shape[:-1],
+                                          cov0.shape[:-2], vehicle_batch))
+    except ValueError:
+        raise ValueError(f"batch shapes do not broadcast: plan {plan.batch_shape}, "
+                         f"initial_mean {tuple(mean0.shape[:-1])}, initial_cov "
+                         f"{tuple(cov0.shape[:-2])}, vehicle {vehicle_batch}") from None
+    if _checks.is_concrete(plan.durations):
+        total = np.asarray(plan.total_duration, np.float64)
+        if np.any(total <= 0):
+            raise ValueError("every plan needs a positive total duration")
+    leaves = (vehicle.damping, vehicle.input_matrix, vehicle.gains, plan.velocities,
+              plan.durations)
+    if _checks.is_concrete(*leaves):
+        step = np.asarray(plan.total_duration, np.float64)[..., None] / (num_times - 1)
+        squarings = _host_squarings(vehicle, plan.velocities, plan.durations,
+                                    np.broadcast_to(step, step.shape[:-1] + (2,)))
+    else:
+        squarings = (DEFAULT_SQUARINGS, DEFAULT_SQUARINGS)
+    obstacles = [jax.tree.map(lambda x: jnp.asarray(x, dtype), ob) for ob in obstacles]
+    return _pass_batched(vehicle, plan.velocities, plan.durations, mean0, cov0, obstacles,
+                         squarings=squarings, batch=batch, dtype=jnp.dtype(dtype),
+                         num_times=int(num_times), estimator=estimator,
+                         log_failure=bool(log_failure))
