@@ -45,6 +45,7 @@ the crossing is counted.
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -59,20 +60,24 @@ from ._transition import DEFAULT_SQUARINGS
 from ._vehicle import Vehicle
 
 ESTIMATORS = ("rice", "poisson", "marginal", "union")
-_TAU_NODES = 8     # Gauss-Legendre nodes over the edge span (in probability space)
+_TAU_NODES = 4     # Gauss-Legendre nodes over the edge span (in probability space)
 _CHORD_NODES = 12  # Gauss-Legendre nodes per piece of a region's whitened extent
 _CLIP = 36.0       # standard deviations at which far tails are clipped
+_TWO_PI = 2.0 * math.pi
+_SQRT_2PI = math.sqrt(_TWO_PI)
+_HALF_LOG_2PI = 0.5 * math.log(_TWO_PI)
 _RESOLVED = 1e-6   # below this P(outside), the per-time estimators use the exit bound
 
 
-def _leggauss01(n):
+def _leggauss01(n, dtype):
+    """Gauss-Legendre nodes and weights on [0, 1]."""
     x, w = np.polynomial.legendre.leggauss(n)
-    return 0.5 * (x + 1.0), 0.5 * w
+    return jnp.asarray(0.5 * (x + 1.0), dtype), jnp.asarray(0.5 * w, dtype)
 
 
 def _log1mexp(x):
     """log(1 − eˣ) for x < 0, accurate at both ends (Mächler 2012)."""
-    x = jnp.minimum(x, -1e-300)
+    x = jnp.minimum(x, -jnp.finfo(x.dtype).tiny)
     return jnp.where(x > -0.6931471805599453, jnp.log(-jnp.expm1(x)),
                      jnp.log1p(-jnp.exp(jnp.minimum(x, -0.6931471805599453))))
 
@@ -88,11 +93,11 @@ def _log_ndtr_diff(a, b):
 def _log_h(z):
     """log E[(X + z)⁺] for X ~ N(0, 1), i.e. log(φ(z) + zΦ(z)); asymptotic below −8."""
     zd = jnp.maximum(z, -8.0)
-    direct = jnp.log(jnp.exp(-0.5 * zd**2) / np.sqrt(2 * np.pi) + zd * ndtr(zd))
+    direct = jnp.log(jnp.exp(-0.5 * zd**2) / _SQRT_2PI + zd * ndtr(zd))
     za = jnp.minimum(z, -8.0)
     iz2 = 1.0 / za**2
     series = iz2 * (1.0 - 3.0 * iz2 * (1.0 - 5.0 * iz2 * (1.0 - 7.0 * iz2)))
-    asym = -0.5 * za**2 - 0.5 * np.log(2 * np.pi) + jnp.log(series)
+    asym = -0.5 * za**2 - _HALF_LOG_2PI + jnp.log(series)
     return jnp.where(z > -8.0, direct, asym)
 
 
@@ -119,21 +124,25 @@ def _position_moments(mean, cov, reference, nu_r, jitter):
 def _log_crossing_rate(m, p, a, u, n, length, kappa):
     """log of the Rice intensity of crossings of one edge, per time: (K,).
 
-    ``m`` (K, 4), ``p`` (K, 4, 4): moments of ``(p, ṗ)``; the edge ``a``, ``u``, ``n``
-    (2,), ``length``; ``kappa`` (K,) = ±1, the counted sign of ``ṡ = n·ṗ``.
+    ``m`` (K, 4), ``p`` (K, 4, 4): moments of ``(p, ṗ)``; the edge: start ``a`` (2,),
+    direction ``u`` and normal ``n`` ((2,) or per time (K, 2)), ``length``; ``kappa``
+    (K,) = ±1, the counted sign of ``ṡ = n·ṗ``.
     """
+    u, n = jnp.broadcast_to(u, m[:, :2].shape), jnp.broadcast_to(n, m[:, :2].shape)
     zeros = jnp.zeros_like(n)
-    rows = jnp.stack([jnp.concatenate([n, zeros]), jnp.concatenate([u, zeros]),
-                      jnp.concatenate([zeros, n])])  # s, τ, ṡ
-    mu = m @ rows.T - jnp.concatenate([rows[:2, :2] @ a, jnp.zeros((1,), a.dtype)])
-    c = rows @ p @ rows.T  # (K, 3, 3)
+    rows = jnp.stack([jnp.concatenate([n, zeros], -1), jnp.concatenate([u, zeros], -1),
+                      jnp.concatenate([zeros, n], -1)], -2)  # (K, 3, 4): s, τ, ṡ
+    offset = jnp.stack([n @ a, u @ a, jnp.zeros_like(n[:, 0])], -1)
+    mu = jnp.einsum("kij,kj->ki", rows, m) - offset
+    c = rows @ p @ jnp.swapaxes(rows, -1, -2)  # (K, 3, 3)
     vs = c[:, 0, 0]
-    log_density = -0.5 * mu[:, 0] ** 2 / vs - 0.5 * jnp.log(2 * np.pi * vs)
+    log_density = -0.5 * mu[:, 0] ** 2 / vs - 0.5 * jnp.log(_TWO_PI * vs)
     # Condition (τ, ṡ) on s = 0.
     gain = c[:, 1:, 0] / vs[:, None]
     m2 = mu[:, 1:] - gain * mu[:, :1]
     c2 = c[:, 1:, 1:] - gain[:, :, None] * c[:, None, 0, 1:]
-    vt = jnp.maximum(c2[:, 0, 0], 1e-300)
+    tiny = jnp.finfo(m.dtype).tiny
+    vt = jnp.maximum(c2[:, 0, 0], tiny)
     st = jnp.sqrt(vt)
     lo_z, hi_z = -m2[:, 0] / st, (length - m2[:, 0]) / st
     log_mass = _log_ndtr_diff(lo_z, hi_z)
@@ -141,14 +150,14 @@ def _log_crossing_rate(m, p, a, u, n, length, kappa):
     flip = lo_z + hi_z > 0
     lo, hi = jnp.where(flip, -hi_z, lo_z), jnp.where(flip, -lo_z, hi_z)
     lo, hi = jnp.clip(lo, -_CLIP, _CLIP), jnp.clip(hi, -_CLIP, _CLIP)
-    x, w = _leggauss01(_TAU_NODES)
+    x, w = _leggauss01(_TAU_NODES, m.dtype)
     plo, phi = ndtr(lo), ndtr(hi)
     zeta = ndtri(jnp.clip(plo[:, None] + (phi - plo)[:, None] * x,
                           jnp.finfo(m.dtype).tiny, 1.0 - jnp.finfo(m.dtype).epsneg))
     zeta = jnp.where(flip[:, None], -zeta, zeta)
     # ṡ | (s = 0, τ): Gaussian, linear in ζ = (τ − m_τ)/σ_τ.
     md = m2[:, 1:] + (c2[:, 0, 1] / st)[:, None] * zeta
-    vd = jnp.maximum(c2[:, 1, 1] - c2[:, 0, 1] ** 2 / vt, 1e-300)
+    vd = jnp.maximum(c2[:, 1, 1] - c2[:, 0, 1] ** 2 / vt, tiny)
     sd = jnp.sqrt(vd)[:, None]
     log_e = jnp.log(sd) + _log_h(kappa[:, None] * md / sd)
     log_avg = jax.scipy.special.logsumexp(log_e + jnp.log(w), axis=-1)
@@ -165,7 +174,7 @@ def _region_probability(m, p, vertices):
     """
     l11 = jnp.sqrt(p[:, 0, 0])
     l21 = p[:, 1, 0] / l11
-    l22 = jnp.sqrt(jnp.maximum(p[:, 1, 1] - l21**2, 1e-300))
+    l22 = jnp.sqrt(jnp.maximum(p[:, 1, 1] - l21**2, jnp.finfo(m.dtype).tiny))
     d = vertices - m[:, None, :]
     z1 = d[..., 0] / l11[:, None]
     z2 = (d[..., 1] - l21[:, None] * z1) / l22[:, None]
@@ -173,7 +182,7 @@ def _region_probability(m, p, vertices):
     e2 = jnp.roll(z2, -1, axis=-1) - z2
     # Integrate over u = Φ(z₁), split at the vertices: exact for a constant chord.
     brk = ndtr(jnp.sort(z1, axis=-1))
-    x, w = _leggauss01(_CHORD_NODES)
+    x, w = _leggauss01(_CHORD_NODES, m.dtype)
     width = brk[:, 1:] - brk[:, :-1]  # (K, V-1)
     info = jnp.finfo(m.dtype)
     t = ndtri(jnp.clip(brk[:, :-1, None] + width[..., None] * x, info.tiny,
@@ -192,17 +201,22 @@ def _region_probability(m, p, vertices):
     chord = jnp.maximum(ndtr(upper) - ndtr(lower), 0.0)
     q = jnp.minimum(jnp.sum(width * jnp.sum(w * chord, axis=-1), axis=-1), 1.0)
     # log P(outside). Where the quadrature resolves it, log(1 − q); deep inside, the
-    # largest half-plane exit probabilities (an upper bound, tight there), so that the
-    # gradient still points out of the region.
+    # exit bound (tight there), so that the gradient still points out of the region.
+    resolved = q < 1.0 - _RESOLVED
+    log_out = jnp.where(resolved, jnp.log1p(-jnp.where(resolved, q, 0.0)),
+                        _log_exit_bound(m, p, vertices))
+    return q, jnp.minimum(log_out, 0.0)
+
+
+def _log_exit_bound(m, p, vertices):
+    """log Σₖ P(p beyond edge k's line) >= log P(p ∉ polygon): an upper bound (Boole),
+    tight deep inside. Cheap: one ``log Φ`` per edge. (K,)"""
     edge = jnp.roll(vertices, -1, axis=-2) - vertices
     normal = jnp.stack([edge[..., 1], -edge[..., 0]], -1)  # outward for CCW
     normal = normal / jnp.linalg.norm(normal, axis=-1, keepdims=True)
     sigma = jnp.sqrt(jnp.einsum("kvi,kij,kvj->kv", normal, p, normal))
     depth = jnp.sum(normal * (vertices - m[:, None, :]), -1) / sigma
-    exits = jax.scipy.special.logsumexp(log_ndtr(-depth), axis=-1)
-    resolved = q < 1.0 - _RESOLVED
-    log_out = jnp.where(resolved, jnp.log1p(-jnp.where(resolved, q, 0.0)), exits)
-    return q, jnp.minimum(log_out, 0.0)
+    return jax.scipy.special.logsumexp(log_ndtr(-depth), axis=-1)
 
 
 _FREE, _PENDING, _LOCKED = 0, 1, 2
@@ -254,13 +268,10 @@ def _end_entries(m, p, a, u, n, length, side):
     of the segment, back towards the front, is a first one. Counting these entries bounds
     that case from above. Returns two (K,) arrays."""
     reach = 1e6 * (length + 1.0)  # the strip behind, in effect a half-line
-    out = []
-    for point, kappa in ((a, 1.0), (a + length * u, -1.0)):
-        kap = jnp.full(side.shape, kappa, m.dtype)
-        rates = [_log_crossing_rate(m, p, point, sgn * n, u, reach, kap)
-                 for sgn in (-1.0, 1.0)]  # behind = −side·n
-        out.append(jnp.where(side > 0, rates[0], rates[1]))
-    return out
+    behind = -side[:, None] * n
+    return [_log_crossing_rate(m, p, point, behind, u, reach,
+                               jnp.full(side.shape, kappa, m.dtype))
+            for point, kappa in ((a, 1.0), (a + length * u, -1.0))]
 
 
 def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure):
@@ -268,50 +279,50 @@ def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_fai
     jitter = jnp.finfo(dtype).eps ** 1.5
     m, p = _position_moments(mean, cov, reference, nu_r, jitter)
     m_pos, p_pos = m[:, :2], p[:, :2, :2]
-    log_rates, region, capping, start_out = [], [], [], []
-    q0 = jnp.zeros((), dtype)
+    per_time = estimator in ("marginal", "union")
+    log_rates, region, capping, start = [], [], [], []
     for ob in obstacles:
         a, u, n, length = edges(ob)
         if isinstance(ob, Segment):
-            side, mode = _segment_side(m, p, a[0], u[0], n[0], length[0])
-            locked = mode == _LOCKED
+            a, u, n, length = a[0], u[0], n[0], length[0]
+            side, mode = _segment_side(m, p, a, u, n, length)
+            # The square behind the wall, as seen from the side ``side``.
+            back = -side[:, None] * length * n
+            end = a + length * u
+            corners = [jnp.broadcast_to(a, back.shape), a + back, end + back,
+                       jnp.broadcast_to(end, back.shape)]
+            plus = jnp.stack(corners, -2)
+            minus = jnp.stack([corners[0], corners[3], corners[2], corners[1]], -2)
+            verts = jnp.where((side > 0)[:, None, None], plus, minus)  # CCW either way
+            if per_time:
+                region.append(_region_probability(m_pos, p_pos, verts))
+                continue
             # While the mean sweeps past an end, paths passing it are not behind the wall.
             ends = [jnp.where(mode == _PENDING, -jnp.inf, r)
-                    for r in _end_entries(m, p, a[0], u[0], n[0], length[0], side)]
-            log_rates.append([_log_crossing_rate(m, p, a[0], u[0], n[0], length[0], -side),
-                              *ends])
-            back = -side[:, None] * length[0] * n[0]  # (K, 2): from the wall, behind it
-            start, end = a[0], a[0] + length[0] * u[0]
-            plus = jnp.stack([jnp.broadcast_to(start, back.shape), start + back,
-                              end + back, jnp.broadcast_to(end, back.shape)], -2)
-            minus = jnp.stack([jnp.broadcast_to(start, back.shape),
-                               jnp.broadcast_to(end, back.shape), end + back, start + back],
-                              -2)
-            verts = jnp.where((side > 0)[:, None, None], plus, minus)
-            q, log_out = _region_probability(m_pos, p_pos, verts)
-            region.append((q, log_out))
-            # Only where the mean path has hit the segment is being behind it a sure
-            # failure: only there does the region cap the crossing estimate.
-            capping.append((jnp.where(locked, q, 0.0), jnp.where(locked, log_out, 0.0)))
+                    for r in _end_entries(m, p, a, u, n, length, side)]
+            log_rates.append([_log_crossing_rate(m, p, a, u, n, length, -side), *ends])
+            # Only where the mean path has hit the wall is being behind it a sure failure.
+            capping.append(jnp.where(mode == _LOCKED,
+                                     _log_exit_bound(m_pos, p_pos, verts), 0.0))
         else:
+            verts = jnp.broadcast_to(ob.vertices, (m.shape[0],) + ob.vertices.shape)
+            if per_time:
+                region.append(_region_probability(m_pos, p_pos, verts))
+                continue
             inward = -jnp.ones(m.shape[0], dtype)
             log_rates.append([_log_crossing_rate(m, p, a[k], u[k], n[k], length[k], inward)
                               for k in range(a.shape[0])])
-            verts = jnp.broadcast_to(ob.vertices, (m.shape[0],) + ob.vertices.shape)
-            q, log_out = _region_probability(m_pos, p_pos, verts)
-            region.append((q, log_out))
-            capping.append((q, log_out))
-            q0 = q0 + q[0]
-            start_out.append(log_out[0])
-    q0 = jnp.minimum(q0, 1.0)
-    q_t, log_out = _combine_regions(region)
-    if estimator == "union":
-        fail = jnp.minimum(jnp.sum(q_t), 1.0)
-        return _safe_log(fail) if log_failure else 1.0 - fail
-    if estimator == "marginal":
+            capping.append(_log_exit_bound(m_pos, p_pos, verts))
+            start.append(_region_probability(m_pos[:1], p_pos[:1], verts[:1]))
+    if per_time:
+        q_t, log_out = _combine_regions(region)
+        if estimator == "union":
+            fail = jnp.minimum(jnp.sum(q_t), 1.0)
+            return _safe_log(fail) if log_failure else 1.0 - fail
         log_marginal = jnp.min(log_out)
         return _log1mexp(log_marginal) if log_failure else jnp.exp(log_marginal)
-    log_cap = jnp.min(_combine_regions(capping)[1])  # an upper bound on log P_pass
+    # The worst instant bounds P_pass from above: P(outside all) <= P(outside each).
+    log_cap = jnp.minimum(jnp.min(jnp.stack(capping)), 0.0)
     log_w = jnp.log(weights)
     log_nu = jnp.stack([jax.scipy.special.logsumexp(jnp.stack(r) + log_w)
                         for r in log_rates])  # per obstacle
@@ -320,10 +331,11 @@ def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_fai
         log_pass = -jnp.sum(nu)
     else:
         log_pass = jnp.sum(_log_exclusive(nu))
-    if start_out:  # P(start outside every polygon)
-        ok = q0 < 1.0 - _RESOLVED
-        log_pass = log_pass + jnp.where(ok, jnp.log1p(-jnp.where(ok, q0, 0.0)),
-                                        jnp.min(jnp.stack(start_out)))
+    q0 = jnp.zeros((), dtype)
+    if start:  # P(start outside every polygon)
+        q0, log_start = _combine_regions(start)
+        q0, log_start = q0[0], log_start[0]
+        log_pass = log_pass + log_start
     # The worst instant is an upper bound on P_pass: cap with it (this is what brings a
     # mean path straight through an obstacle to P ≈ 0, with a gradient pointing out).
     log_pass = jnp.minimum(log_pass, log_cap)
@@ -355,7 +367,7 @@ def _log_exclusive(nu):
     by a matching exponential tail so that it stays finite, positive and decreasing."""
     knee = 0.9
     head = jnp.log1p(-jnp.minimum(nu, knee))
-    tail = np.log(1.0 - knee) - (nu - knee) / (1.0 - knee)
+    tail = math.log(1.0 - knee) - (nu - knee) / (1.0 - knee)
     return jnp.where(nu <= knee, head, tail)
 
 
