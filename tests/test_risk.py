@@ -1,0 +1,211 @@
+"""Obstacles and pass probability, against Monte Carlo of the linearised model (numpy,
+tests/_reference.py) and of the nonlinear plant."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import uncertainty_jax as uj
+from _reference import linear_pass_mc
+from uncertainty_jax._obstacles import polyline_hits
+
+WALL = ("segment", [4.48, 0.0], [4.48, 2.5])  # beyond the turn of plan (48)
+SQUARE = ("polygon", [[4.5, 0.6], [4.9, 0.6], [4.9, 1.6], [4.5, 1.6]])
+TIP = ("segment", [3.3, -1.0], [3.3, -0.2])  # the path sweeps past its upper end
+
+
+def lib(ob):
+    return uj.Segment(ob[1], ob[2]) if ob[0] == "segment" else uj.Polygon(ob[1])
+
+
+# -- geometry ------------------------------------------------------------------------
+
+def test_obstacles_refuse_bad_input():
+    with pytest.raises(ValueError, match="at least 3 vertices"):
+        uj.Polygon([[0, 0], [1, 0]])
+    with pytest.raises(ValueError, match="distinct ends"):
+        uj.Segment([1.0, 2.0], [1.0, 2.0])
+    with pytest.raises(ValueError, match="NaN"):
+        uj.Segment([np.nan, 0.0], [1.0, 0.0])
+    with pytest.raises(ValueError, match="NaN"):
+        uj.Polygon([[0, 0], [1, np.nan], [0, 1]])
+    with pytest.raises(ValueError, match="non-zero area"):
+        uj.Polygon([[0, 0], [1, 1], [2, 2]])  # degenerate: collinear
+    with pytest.raises(ValueError, match="convex"):
+        uj.Polygon([[0, 0], [2, 0], [0.5, 0.5], [0, 2]])
+    with pytest.raises(ValueError, match=r"start must have shape \(2\)"):
+        uj.Segment([0.0, 0.0, 0.0], [1.0, 0.0])
+    with pytest.raises(TypeError, match="obstacles"):
+        uj.pass_probability(uj.towing_tank(), uj.paper_plan(), [])
+    with pytest.raises(TypeError, match=r"obstacles\[1\]"):
+        uj.pass_probability(uj.towing_tank(), uj.paper_plan(), [lib(WALL), "wall"])
+
+
+def test_polygon_orientation_is_normalised():
+    ccw = uj.Polygon(SQUARE[1])
+    cw = uj.Polygon(SQUARE[1][::-1])
+    area = lambda v: 0.5 * np.sum(v[:, 0] * np.roll(v[:, 1], -1)  # noqa: E731
+                                  - np.roll(v[:, 0], -1) * v[:, 1])
+    assert area(np.asarray(cw.vertices)) > 0
+    veh, plan = uj.towing_tank(), uj.paper_plan()
+    np.testing.assert_allclose(uj.pass_probability(veh, plan, [cw]),
+                               uj.pass_probability(veh, plan, [ccw]), rtol=1e-12)
+
+
+def test_polyline_hits_edge_cases():
+    wall = uj.Segment([1.0, 0.0], [1.0, 2.0])
+    # Tangent: the path touches the segment's end point, and runs along the segment.
+    touch_end = jnp.array([[0.0, 2.0], [1.0, 2.0], [2.0, 3.0]])
+    along = jnp.array([[1.0, -1.0], [1.0, 0.5], [1.0, 3.0]])
+    miss = jnp.array([[0.0, 2.1], [2.0, 2.1]])
+    cross = jnp.array([[0.0, 1.0], [2.0, 1.0]])
+    assert bool(polyline_hits(touch_end, [wall]))
+    assert bool(polyline_hits(along, [wall]))
+    assert not bool(polyline_hits(miss, [wall]))
+    assert bool(polyline_hits(cross, [wall]))
+    square = uj.Polygon([[0, 0], [1, 0], [1, 1], [0, 1]])
+    inside = jnp.array([[0.5, 0.5], [0.6, 0.6]])  # never crosses an edge
+    assert bool(polyline_hits(inside, [square]))
+    assert not bool(polyline_hits(jnp.array([[2.0, 2.0], [3.0, 2.0]]), [square]))
+
+
+# -- against Monte Carlo of the linearised model ---------------------------------------
+
+@pytest.mark.parametrize("obstacle", [WALL, SQUARE, TIP], ids=["wall", "square", "tip"])
+def test_rice_matches_linear_model_monte_carlo(tank, paper, obstacle):
+    frac, se = linear_pass_mc(tank, paper.velocities, paper.durations, [obstacle],
+                              20000, 0.02, seed=7)
+    est = {e: float(uj.pass_probability(tank, paper, [lib(obstacle)], estimator=e))
+           for e in ("rice", "poisson", "marginal", "union")}
+    assert 0.8 < frac < 0.97  # the scenario is informative
+    assert abs(est["rice"] - frac) < 0.01 + 4 * se, (est, frac, se)
+    assert abs(est["poisson"] - frac) < 0.02 + 4 * se
+    # Boole's inequality over the grid is far below; the worst instant is above.
+    assert est["union"] < frac - 0.1
+    if obstacle[0] == "polygon":  # for a polygon the worst instant is an upper bound
+        assert est["marginal"] > frac - 4 * se
+
+
+def test_start_inside_a_polygon_has_zero_pass_probability(tank, paper):
+    start = uj.Polygon([[-1.0, -0.5], [1.0, -0.5], [1.0, 0.5], [-1.0, 0.5]])
+    for est in ("rice", "poisson", "marginal", "union"):
+        assert float(uj.pass_probability(tank, paper, [start], estimator=est)) == 0.0
+
+
+def test_wall_tangent_to_the_mean_path(tank, paper):
+    # The mean path reaches x ≈ 4.367 in the turn; a wall there is grazed by half the
+    # paths at that instant and by more over the whole encounter.
+    wall = ("segment", [4.367, 0.0], [4.367, 2.5])
+    frac, se = linear_pass_mc(tank, paper.velocities, paper.durations, [wall], 10000,
+                              0.02, seed=3)
+    p = float(uj.pass_probability(tank, paper, [lib(wall)]))
+    assert 0.0 < p < 0.5 and 0.0 < frac < 0.5
+    assert abs(p - frac) < 0.03 + 4 * se
+
+
+def test_grid_convergence(tank, paper):
+    coarse = uj.pass_probability(tank, paper, [lib(TIP)], num_times=301)
+    fine = uj.pass_probability(tank, paper, [lib(TIP)], num_times=1201)
+    assert abs(float(coarse) - float(fine)) < 2e-3
+
+
+# -- transforms, batching, dtypes -------------------------------------------------------
+
+def test_batched_equals_loop_and_composes_with_jit_and_vmap(tank):
+    rng = np.random.default_rng(0)
+    vel = np.asarray(uj.paper_plan().velocities) * rng.uniform(0.9, 1.1, (2, 3, 1, 1))
+    dur = np.full((2, 3, 3), 10.0)
+    plans = uj.Plan(vel, dur)
+    obs = [lib(WALL), lib(SQUARE)]
+    out = uj.pass_probability(tank, plans, obs)
+    assert out.shape == (2, 3)
+    loop = np.array([[float(uj.pass_probability(tank, uj.Plan(vel[i, j], dur[i, j]), obs))
+                      for j in range(3)] for i in range(2)])
+    np.testing.assert_allclose(out, loop, rtol=1e-10)
+    jitted = jax.jit(lambda v: uj.pass_probability(tank, uj.Plan(v, dur), obs))(vel)
+    np.testing.assert_allclose(jitted, out, rtol=1e-10)
+    mapped = jax.vmap(lambda v: uj.pass_probability(tank, uj.Plan(v, dur[0, 0]), obs))(
+        vel.reshape(6, 3, 3))
+    np.testing.assert_allclose(mapped.reshape(2, 3), out, rtol=1e-10)
+
+
+def test_float32_agrees_with_float64(tank, paper):
+    f32 = lambda x: jax.tree.map(lambda y: jnp.asarray(y, jnp.float32), x)  # noqa: E731
+    for ob in (WALL, SQUARE, TIP):
+        p64 = uj.pass_probability(tank, paper, [lib(ob)])
+        p32 = uj.pass_probability(f32(tank), f32(paper), [f32(lib(ob))])
+        assert p32.dtype == jnp.float32
+        assert abs(float(p32) - float(p64)) < 1e-4
+
+
+def _fd(f, x, h=1e-5):
+    x = np.asarray(x, float)
+    g = np.zeros_like(x)
+    for i in np.ndindex(x.shape):
+        e = np.zeros_like(x)
+        e[i] = h
+        g[i] = (float(f(x + e)) - float(f(x - e))) / (2 * h)
+    return g
+
+
+def test_gradients_match_finite_differences(tank, paper):
+    obs = [lib(WALL), lib(SQUARE)]
+    f_vel = lambda v: uj.pass_probability(tank, uj.Plan(v, paper.durations), obs)  # noqa
+    f_dur = lambda d: uj.pass_probability(tank, uj.Plan(paper.velocities, d), obs)  # noqa
+    g_vel = np.asarray(jax.grad(f_vel)(paper.velocities))
+    g_dur = np.asarray(jax.grad(f_dur)(paper.durations))
+    np.testing.assert_allclose(g_vel, _fd(f_vel, paper.velocities), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(g_dur, _fd(f_dur, paper.durations), rtol=1e-4, atol=1e-6)
+    assert g_vel[1, 0] < 0  # a faster turn swings wider, towards the wall
+
+
+@pytest.mark.parametrize("x, regime", [(3.9, "hit"), (4.48, "mid"), (6.0, "far")])
+def test_gradients_are_finite_and_well_signed(tank, paper, x, regime):
+    """Moving the wall away raises P_pass (lowers log P_fail) in every regime, even
+    where P ≈ 0 (the mean path runs through the wall) or P ≈ 1."""
+    def prob(x, **kw):
+        return uj.pass_probability(tank, paper, [uj.Segment(jnp.stack([x, 0.0]),
+                                                            jnp.stack([x, 2.5]))], **kw)
+    x = jnp.asarray(x)
+    p = float(prob(x))
+    g = float(jax.grad(prob)(x))
+    g_log = float(jax.grad(lambda x: prob(x, log_failure=True))(x))
+    assert np.isfinite(g) and np.isfinite(g_log)
+    assert g_log < 0
+    if regime == "hit":
+        assert p < 1e-4 and g > 0
+    elif regime == "mid":
+        assert 0.5 < p < 0.95 and g > 0
+    else:
+        assert p > 1 - 1e-12 and g >= 0
+
+
+# -- the nonlinear plant -----------------------------------------------------------------
+
+def test_monte_carlo_counting_agrees_where_the_plant_is_near_linear(tank):
+    """On a straight plan the mean error is ~0 and the heading error small, so the
+    nonlinear plant is close to its linearisation: the fraction of simulated paths that
+    touch nothing (shared edge geometry) agrees with the estimate."""
+    plan = uj.Plan([[0.3, 0.0, 0.0]], [12.0])
+    wall = uj.Segment([1.0, 0.22], [3.5, 0.22])  # alongside, 2σ away
+    p = float(uj.pass_probability(tank, plan, [wall]))
+    s = uj.simulate(tank, plan, np.linspace(0, 12, 241), jax.random.key(5), 4000, dt=0.02)
+    frac = float(s.pass_fraction([wall]))
+    se = np.sqrt(frac * (1 - frac) / 4000)
+    assert 0.6 < p < 0.98
+    assert abs(frac - p) < 0.02 + 4 * se, (frac, p)
+    lin, lin_se = linear_pass_mc(tank, plan.velocities, plan.durations,
+                                 [("segment", [1.0, 0.22], [3.5, 0.22])], 8000, 0.02, seed=4)
+    assert abs(lin - p) < 0.01 + 4 * lin_se, (lin, p)
+
+
+def test_bad_arguments(tank, paper):
+    with pytest.raises(ValueError, match="estimator"):
+        uj.pass_probability(tank, paper, [lib(WALL)], estimator="worst")
+    with pytest.raises(ValueError, match="num_times"):
+        uj.pass_probability(tank, paper, [lib(WALL)], num_times=2)
+    with pytest.raises(TypeError, match="vehicle"):
+        uj.pass_probability(paper, paper, [lib(WALL)])
+    with pytest.raises(ValueError, match="positive total duration"):
+        uj.pass_probability(tank, uj.Plan(paper.velocities, jnp.zeros(3)), [lib(WALL)])
