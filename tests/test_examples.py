@@ -21,6 +21,8 @@ def test_main_job_prints_table_and_writes_png(tmp_path):
     std_end = float(rows[0].split()[-1])
     assert 0.05 < std_end < 0.2  # Fig. 3: about 0.1 m
     assert png.stat().st_size > 10_000
+    p_pass = float(proc.stdout.split("(cf. Table I):")[1].split()[0])
+    assert 0.8 < p_pass < 0.95
 
 
 @pytest.mark.parametrize("notebook", sorted((ROOT / "notebooks").glob("*.ipynb")),
@@ -59,6 +61,31 @@ def test_paper_fig4_benchmark_quick(tmp_path):
     ours = [r for r in data["rules"] if r["rule"] == "gauss_hermite" and r["param"] == 2][0]
     assert abs(data["python_loop"]["std"] - ours["std"]) < 1e-9 * ours["std"]
     assert png.stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_paper_table1_benchmark_quick(tmp_path):
+    out = tmp_path / "t1.json"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "paper_table1.py"),
+                           "--quick", "--out", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert 0.8 < data["analytic"]["p_pass"] < 0.95
+    assert [r["runs"] for r in data["monte_carlo"]] == [10, 100, 1000]
+    assert (tmp_path / "t1.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_pass_accuracy_benchmark_quick(tmp_path):
+    out = tmp_path / "pa.json"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "pass_accuracy.py"),
+                           "--quick", "--out", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert rows and all(0 <= r["linear_mc"] <= 1 for r in rows)
+    assert all(set(r["estimators"]) == {"rice", "poisson", "marginal", "union"} for r in rows)
 
 
 def test_readme_python_examples_run():

@@ -59,11 +59,16 @@ def main(argv=None) -> int:
         print()
         print(f"{len(times)} output times in {elapsed * 1e3:.2f} ms (after compilation)")
 
+        # Table I: the wall is our choice (the paper does not give its position).
+        wall = uj.Segment([4.48, 0.0], [4.48, 2.5])
+        p_pass = float(uj.pass_probability(vehicle, plan, [wall]))
+        print(f"P_pass of the wall X = 4.48 m, 0 <= Y <= 2.5 m (cf. Table I): {p_pass:.4f}")
+
         if not args.no_plot:
             try:
                 from ._plotting import corridor_figure
 
-                corridor_figure(out, times, args.png)
+                corridor_figure(out, times, args.png, obstacles=[wall])
                 print(f"wrote {args.png}")
             except ImportError:
                 print("matplotlib is not installed: no figure (pip install 'uncertainty_jax[plot]')")

@@ -39,6 +39,14 @@ class Samples:
         """
         return 1.0 - jnp.mean(polyline_hits(self.pose[..., :2], obstacles))
 
+    def statistics(self):
+        """Sample mean (K, 6) and covariance (K, 6, 6) of the local errors."""
+        mean = jnp.mean(self.local, axis=0)
+        dev = self.local - mean
+        n = self.local.shape[0]
+        cov = jnp.einsum("ski,skj->kij", dev, dev) / max(n - 1, 1)
+        return mean, cov
+
 
 def _schedule(durations, times, dt):
     """Step sizes covering [0, T] with steps <= dt that land exactly on every maneuver

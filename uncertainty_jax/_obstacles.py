@@ -139,9 +139,14 @@ def polyline_hits(points, obstacles):
     inside a polygon touches it. Used to count Monte Carlo paths; shares :func:`edges`
     with the analytic estimators.
     """
+    return _polyline_hits(jnp.asarray(points), check_obstacles(obstacles))
+
+
+@jax.jit
+def _polyline_hits(points, obstacles):
     p0, p1 = points[..., :-1, None, :], points[..., 1:, None, :]
     hit = jnp.zeros(points.shape[:-2], bool)
-    for ob in check_obstacles(obstacles):
+    for ob in obstacles:
         a, u, n, length = edges(ob)
         b = a + length[:, None] * u
         d = p1 - p0

@@ -469,3 +469,34 @@ def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str 
                          squarings=squarings, batch=batch, dtype=jnp.dtype(dtype),
                          num_times=int(num_times), estimator=estimator,
                          log_failure=bool(log_failure))
+
+
+def pass_probability_from_moments(moments, plan: Plan, obstacles, *, estimator="rice"):
+    """The estimators of :func:`pass_probability` applied to given moments, e.g. the
+    sample moments of a Monte Carlo run ("P_pass from statistics" in Table I).
+
+    ``moments``: a :class:`Moments`-like object for one plan with ``mean`` (K, 6),
+    ``cov`` (K, 6, 6) and ``reference`` (K, 3) on the even grid
+    ``linspace(0, plan duration, K)``, K >= 3.
+    """
+    obstacles = check_obstacles(obstacles)
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    mean = jnp.asarray(moments.mean)
+    k = mean.shape[-2]
+    if mean.ndim != 2 or k < 3 or plan.batch_shape != ():
+        raise ValueError("moments must be for one plan on an even grid of K >= 3 times")
+    dtype = mean.dtype
+    times = jnp.linspace(0.0, 1.0, k, dtype=dtype) * jnp.sum(plan.durations)
+    ends = jnp.cumsum(plan.durations)
+    idx = jnp.clip(jnp.searchsorted(ends, times, side="left"), 0, plan.num_maneuvers - 1)
+    nu_r = jnp.asarray(plan.velocities, dtype)[idx]
+    trap = jnp.ones((k,), dtype).at[0].set(0.5).at[-1].set(0.5)
+    weights = trap * jnp.sum(plan.durations) / (k - 1)
+    obstacles = [jax.tree.map(lambda x: jnp.asarray(x, dtype), ob) for ob in obstacles]
+    return _risk_one_jit(mean, jnp.asarray(moments.cov, dtype),
+                         jnp.asarray(moments.reference, dtype), nu_r, weights, obstacles,
+                         estimator=estimator, log_failure=False)
+
+
+_risk_one_jit = jax.jit(_risk_one, static_argnames=("estimator", "log_failure"))
