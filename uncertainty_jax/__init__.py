@@ -1,5 +1,6 @@
 """Analytic path-following error statistics for planar vehicles (Greytak & Hover, 2009)."""
 
+from ._library import ManeuverLibrary as ManeuverLibrary
 from ._lqr import design_gains as design_gains
 from ._montecarlo import Samples as Samples
 from ._montecarlo import simulate as simulate

@@ -11,35 +11,43 @@ moments ``ē₀, Σ₀`` of :func:`propagate`.
 
 Estimators (``estimator=``):
 
-- ``"marginal"``: ``1 − max_t P(p(t) ∈ region)``, the worst instant alone. An upper
-  bound on ``P_pass`` for polygons; it ignores that a path can cross and come back.
-- ``"union"``: ``1 − Σ_t P(p(t) ∈ region)`` over the time grid: Boole's inequality, a
-  lower bound that degrades as the grid is refined, since neighbouring instants are
-  almost the same event.
 - ``"rice"`` (default): Rice's formula for the expected number of crossings of an edge
-  (S. O. Rice, *Mathematical analysis of random noise*, Bell Syst. Tech. J. 24, 1945;
-  H. Cramér & M. R. Leadbetter, *Stationary and Related Stochastic Processes*, 1967,
-  ch. 10, for the non-stationary form), counted in one direction only — into a polygon,
-  or away from the side of a segment the mean path is on — and within the edge's span:
+  (S. O. Rice, *Mathematical analysis of random noise*, Bell Syst. Tech. J. 23-24,
+  1944-45; H. Cramér & M. R. Leadbetter, *Stationary and Related Stochastic Processes*,
+  1967, ch. 10, for the non-stationary form), counted within the edge's span and in
+  one direction only:
 
       ν = Σ_edges ∫ f_{s(t)}(0) E[(κ ṡ)⁺ 1{τ(t) ∈ [0, L]} | s(t) = 0] dt
 
-  with ``s`` the signed distance to the edge's line and ``τ`` the position along it.
-  Crossings are then taken as a Poisson stream (the classical out-crossing
-  approximation of structural reliability; e.g. O. Ditlevsen & H. O. Madsen,
-  *Structural Reliability Methods*, 1996, ch. 15):
-  ``P_pass = (1 − P(start inside)) · exp(−ν)``. Exact as ``ν → 0``; it overstates
-  ``P_pass`` when crossings are near-certain (a mean path straight through an obstacle
-  gives ``exp(−1)``), so it is capped by the marginal estimate, a valid upper bound.
+  with ``s`` the signed distance to the edge's line, ``τ`` the position along it, and
+  ``κ`` the counted direction: into a polygon; away from the side of a wall that the
+  paths are on (see :func:`_segment_side`), plus the entries into the strip behind a
+  wall through its end lines (:func:`_end_entries`). An obstacle met in one place is
+  crossed at most once per path (a path that crosses comes back the other way), so
+  ``P_fail = ν`` there — Rice's upper bound ``P(N >= 1) <= E[N]``, attained — continued
+  smoothly past ``ν = 0.9``. Obstacles are taken as independent:
+  ``P_pass = P(start outside) · Π_obstacles (1 − ν_o)``.
+- ``"poisson"``: the classical out-crossing approximation of structural reliability
+  (O. Ditlevsen & H. O. Madsen, *Structural Reliability Methods*, 1996, ch. 15): the
+  counted crossings form a Poisson stream, ``P_pass = P(start outside) · exp(−Σ ν)``.
+  Better when a path has many independent chances (a long wall close alongside); it
+  overstates ``P_pass`` by about ``ν²/2`` for a single encounter.
+- ``"marginal"``: ``1 − max_t P(p(t) ∈ region)``, the worst instant alone. An upper
+  bound on ``P_pass`` for polygons; it ignores that the path has many instants.
+- ``"union"``: ``1 − Σ_t P(p(t) ∈ region)`` over the time grid (Boole), a lower bound
+  that degrades as the grid is refined, since neighbouring instants are almost the same
+  event.
 
-``benchmarks/pass_accuracy.py`` measures all three against Monte Carlo of the
-linearised model; the table is in ``benchmarks/README.md``.
+The crossing estimators are capped by the worst instant, computed with the cheap exit
+bound ``P(p ∉ polygon) <= Σ_k P(beyond edge k)``: that is what brings a mean path straight
+through an obstacle (where ``ν → 1`` carries no gradient) to ``P ≈ 0``, with a gradient
+that points out. ``benchmarks/pass_accuracy.py`` measures all four against Monte Carlo
+of the linearised model; the table is in ``benchmarks/README.md``.
 
 **Regions for the per-time estimators.** A polygon's region is the polygon. A segment
 has no area; its region is the square behind it (side = its length) as seen from the
-mean path. The side of a segment changes only where the mean path passes it outside its
-span (around an end), so a mean path that crosses a wall stays "in front" of it, and
-the crossing is counted.
+paths' side, and it caps the crossing estimate only where the mean path itself has hit
+the wall.
 """
 
 from __future__ import annotations

@@ -1,0 +1,163 @@
+"""A library of trim maneuvers: operators computed once, plans scored by composition.
+
+Maneuver-based planners (Frazzoli, Dahleh & Feron 2005, the paper's ref. [2]) build plans
+as sequences of a few trims. Every trim ``l`` has a fixed ``(ν_r, T)``, so its transition
+operators ``(Φ_l, g_l, Q_l)`` of (30), (32), (41) are the same in every plan. A candidate
+sequence ``(l₁, …, l_M)`` then costs only the compositions (44)-(45):
+
+    ē₀ ← Φ_l ē₀ + g_l − Δν_r,      Σ₀ ← Φ_l Σ₀ Φ_lᵀ + Q_l,
+
+with no matrix exponential per plan.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _checks
+from ._dynamics import error_dynamics
+from ._linalg import congruence, mv
+from ._plan import Plan, arc, compose, rotation
+from ._propagate import Moments, _host_squarings, _rotate_position_block, propagate
+from ._transition import transition
+from ._vehicle import Vehicle
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ManeuverLibrary:
+    """L trim maneuvers of one vehicle, with their transition operators precomputed.
+
+    **Arguments:**
+
+    - ``vehicle``: an unbatched :class:`Vehicle`.
+    - ``velocities``: (L, 3) reference velocities ``ν_r`` of the trims.
+    - ``durations``: (L,) positive durations in seconds.
+
+    Sequences of trim indices, shape (..., M), stand for the plans
+    ``Plan(velocities[seq], durations[seq])`` (see :meth:`plan`).
+    """
+
+    vehicle: Vehicle
+    velocities: jax.Array
+    durations: jax.Array
+
+    def __post_init__(self):
+        if not isinstance(self.vehicle, Vehicle) or self.vehicle.damping.ndim != 2:
+            raise TypeError("vehicle must be one (unbatched) uncertainty_jax.Vehicle")
+        vel = _checks.as_float_array(self.velocities, "velocities", (None, 3))
+        dur = _checks.as_float_array(self.durations, "durations", (None,))
+        if vel.shape[0] == 0:
+            raise ValueError("a ManeuverLibrary needs at least one trim (L >= 1), got an "
+                             "empty one")
+        if vel.shape[0] != dur.shape[0]:
+            raise ValueError(f"velocities has {vel.shape[0]} trims but durations has "
+                             f"{dur.shape[0]}")
+        _checks.check_finite(vel, "velocities")
+        _checks.check_finite(dur, "durations")
+        if _checks.is_concrete(dur) and np.any(np.asarray(dur) <= 0):
+            raise ValueError("trim durations must be > 0")
+        object.__setattr__(self, "velocities", vel)
+        object.__setattr__(self, "durations", dur)
+        squarings = _host_squarings(self.vehicle, vel, dur, dur[:, None])[0]
+        object.__setattr__(self, "_ops", _trim_operators(self.vehicle, vel, dur, squarings))
+
+    @property
+    def size(self) -> int:
+        """L, the number of trims."""
+        return int(self.velocities.shape[0])
+
+    def _check(self, sequences):
+        seq = jnp.asarray(sequences)
+        if not jnp.issubdtype(seq.dtype, jnp.integer):
+            raise TypeError(f"sequences must be integer trim indices, got dtype {seq.dtype}")
+        if seq.ndim < 1 or seq.shape[-1] < 1:
+            raise ValueError(f"sequences must have shape (..., M) with M >= 1, got "
+                             f"{tuple(seq.shape)}")
+        if _checks.is_concrete(seq) and seq.size:
+            lo, hi = int(seq.min()), int(seq.max())
+            if lo < 0 or hi >= self.size:
+                raise ValueError(f"sequence indices must lie in [0, {self.size - 1}] for a "
+                                 f"library of {self.size} trims; got [{lo}, {hi}]")
+        return seq
+
+    def plan(self, sequences) -> Plan:
+        """The :class:`Plan` that sequences (..., M) stand for."""
+        seq = self._check(sequences)
+        return Plan(self.velocities[seq], self.durations[seq])
+
+    def enumerate(self, num_maneuvers: int) -> np.ndarray:
+        """All ``L^M`` sequences of ``num_maneuvers`` trims, shape (L^M, M)."""
+        if not isinstance(num_maneuvers, (int, np.integer)) or num_maneuvers < 1:
+            raise ValueError(f"num_maneuvers must be a positive int, got {num_maneuvers!r}")
+        return np.array(list(itertools.product(range(self.size), repeat=num_maneuvers)),
+                        dtype=np.int32).reshape(-1, num_maneuvers)
+
+    def sample(self, key, num: int, num_maneuvers: int) -> jax.Array:
+        """``num`` sequences drawn uniformly (with replacement), shape (num, M)."""
+        return jax.random.randint(key, (num, num_maneuvers), 0, self.size)
+
+    def propagate(self, sequences, times=None) -> Moments:
+        """Moments along the plans that ``sequences`` (..., M) stand for.
+
+        With ``times=None``: the moments at the end of each plan (K = 1), by composition
+        of the precomputed operators only. With ``times``: the same as :func:`propagate`
+        on :meth:`plan` (the operators to times inside a maneuver depend on the time, so
+        that path computes them per plan).
+        """
+        seq = self._check(sequences)
+        if times is not None:
+            return propagate(self.vehicle, self.plan(seq), times)
+        return _compose_final(self._ops, self.velocities, seq)
+
+    def pass_probability(self, sequences, obstacles, **kwargs):
+        """:func:`pass_probability` of the plans that ``sequences`` stand for."""
+        from ._risk import pass_probability
+
+        return pass_probability(self.vehicle, self.plan(sequences), obstacles, **kwargs)
+
+
+def _trim_operators(vehicle, velocities, durations, squarings):
+    a0, d, w = error_dynamics(vehicle, velocities)
+    phi, g, q, ok = transition(a0, d, w, durations, squarings)
+    chord = arc(velocities, durations)  # each trim's displacement in its start frame
+    return {"phi": phi, "g": g, "q": q, "chord": chord, "ok": ok}
+
+
+@jax.jit
+def _compose_final(ops, velocities, seq):
+    batch = seq.shape[:-1]
+    flat = seq.reshape(-1, seq.shape[-1])
+
+    def one(s):
+        vel = velocities[s]
+        jumps = jnp.concatenate([vel[1:] - vel[:-1], jnp.zeros((1, 3), vel.dtype)], 0)
+        jumps = jnp.concatenate([jumps, jnp.zeros_like(jumps)], -1)
+
+        def step(carry, x):
+            mean, cov, pose = carry
+            idx, jump = x
+            mean = mv(ops["phi"][idx], mean) + ops["g"][idx] - jump
+            cov = congruence(ops["phi"][idx], cov) + ops["q"][idx]
+            return (mean, cov, compose(pose, ops["chord"][idx])), None
+
+        dtype = ops["g"].dtype
+        init = (jnp.zeros((6,), dtype), jnp.zeros((6, 6), dtype), jnp.zeros((3,), dtype))
+        # The last maneuver's jump is not applied: the end is the left limit.
+        (mean, cov, pose), _ = jax.lax.scan(step, init, (s, jumps))
+        ok = jnp.all(ops["ok"][s])
+        return mean, cov, pose, ok
+
+    mean, cov, pose, ok = jax.vmap(one)(flat)
+    psi = pose[:, 2]
+    mean_g = _rotate_position_block(mean, psi, matrix=False)
+    cov_g = _rotate_position_block(cov, psi, matrix=True)
+    poison = lambda x: jnp.where(ok.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.nan)  # noqa
+    shape = lambda x: poison(x).reshape(batch + (1,) + x.shape[1:])  # noqa: E731
+    return Moments(shape(mean), shape(cov), shape(mean_g), shape(cov_g), shape(pose),
+                   ok.reshape(batch))
