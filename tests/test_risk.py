@@ -209,3 +209,17 @@ def test_bad_arguments(tank, paper):
         uj.pass_probability(paper, paper, [lib(WALL)])
     with pytest.raises(ValueError, match="positive total duration"):
         uj.pass_probability(tank, uj.Plan(paper.velocities, jnp.zeros(3)), [lib(WALL)])
+
+
+def test_chunked_path_equals_one_call(tank):
+    rng = np.random.default_rng(1)
+    vel = np.asarray(uj.paper_plan().velocities) * rng.uniform(0.9, 1.1, (2, 9, 1, 1))
+    plans = uj.Plan(vel, np.full((2, 9, 3), 10.0))
+    obs = [lib(WALL)]
+    whole = uj.pass_probability(tank, plans, obs, num_times=51)
+    chunked = uj.pass_probability(tank, plans, obs, num_times=51, chunk_size=4,
+                                  progress=True)
+    assert chunked.shape == (2, 9)
+    np.testing.assert_allclose(chunked, whole, rtol=1e-12)
+    with pytest.raises(ValueError, match="chunk_size"):
+        uj.pass_probability(tank, plans, obs, chunk_size=0)

@@ -274,12 +274,20 @@ def _end_entries(m, p, a, u, n, length, side):
     """log rates of paths entering the strip behind a segment through its two end
     lines (without touching it): such a path is behind the wall, and its next crossing
     of the segment, back towards the front, is a first one. Counting these entries bounds
-    that case from above. Returns two (K,) arrays."""
+    that case from above. Returns the two end lines as edges for :func:`_edge_rates`:
+    ``(points, directions, normals, lengths, kappas)``, each a pair."""
     reach = 1e6 * (length + 1.0)  # the strip behind, in effect a half-line
     behind = -side[:, None] * n
-    return [_log_crossing_rate(m, p, point, behind, u, reach,
-                               jnp.full(side.shape, kappa, m.dtype))
-            for point, kappa in ((a, 1.0), (a + length * u, -1.0))]
+    normal = jnp.broadcast_to(u, behind.shape)
+    return ((a, a + length * u), (behind, behind), (normal, normal), (reach, reach),
+            (jnp.ones_like(side), -jnp.ones_like(side)))
+
+
+def _edge_rates(m, p, a, u, n, length, kappa):
+    """:func:`_log_crossing_rate` of several edges (leading axis), as one vmapped
+    program: (E, K)."""
+    return jax.vmap(_log_crossing_rate, in_axes=(None, None, 0, 0, 0, 0, 0))(
+        m, p, a, u, n, length, kappa)
 
 
 def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure):
@@ -305,10 +313,16 @@ def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_fai
             if per_time:
                 region.append(_region_probability(m_pos, p_pos, verts))
                 continue
+            # The wall itself, then the two end lines (one vmapped program for all three).
+            ends = _end_entries(m, p, a, u, n, length, side)
+            k = m.shape[0]
+            rates = _edge_rates(m, p, jnp.stack([a, *ends[0]]),
+                                jnp.stack([jnp.broadcast_to(u, (k, 2)), *ends[1]]),
+                                jnp.stack([jnp.broadcast_to(n, (k, 2)), *ends[2]]),
+                                jnp.stack([length, *ends[3]]), jnp.stack([-side, *ends[4]]))
             # While the mean sweeps past an end, paths passing it are not behind the wall.
-            ends = [jnp.where(mode == _PENDING, -jnp.inf, r)
-                    for r in _end_entries(m, p, a, u, n, length, side)]
-            log_rates.append([_log_crossing_rate(m, p, a, u, n, length, -side), *ends])
+            rates = rates.at[1:].set(jnp.where(mode == _PENDING, -jnp.inf, rates[1:]))
+            log_rates.append(list(rates))
             # Only where the mean path has hit the wall is being behind it a sure failure.
             capping.append(jnp.where(mode == _LOCKED,
                                      _log_exit_bound(m_pos, p_pos, verts), 0.0))
@@ -318,8 +332,11 @@ def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_fai
                 region.append(_region_probability(m_pos, p_pos, verts))
                 continue
             inward = -jnp.ones(m.shape[0], dtype)
-            log_rates.append([_log_crossing_rate(m, p, a[k], u[k], n[k], length[k], inward)
-                              for k in range(a.shape[0])])
+            e = a.shape[0]
+            log_rates.append(list(_edge_rates(
+                m, p, a, jnp.broadcast_to(u[:, None], (e,) + m[:, :2].shape),
+                jnp.broadcast_to(n[:, None], (e,) + m[:, :2].shape), length,
+                jnp.broadcast_to(inward, (e,) + inward.shape))))
             capping.append(_log_exit_bound(m_pos, p_pos, verts))
             start.append(_region_probability(m_pos[:1], p_pos[:1], verts[:1]))
     if per_time:
@@ -410,7 +427,8 @@ def _pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squ
 
 def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
                      num_times: int = 301, initial_mean=None, initial_cov=None,
-                     log_failure: bool = False):
+                     log_failure: bool = False, chunk_size: int = 4096,
+                     progress: bool | None = None):
     """Probability that the vehicle's path touches no obstacle over the whole plan.
 
     The moments of :func:`propagate` on an even grid of ``num_times`` instants over each
@@ -429,6 +447,11 @@ def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str 
     - ``initial_mean``, ``initial_cov``: as in :func:`propagate`.
     - ``log_failure``: return ``log(1 − P_pass)`` instead, accurate where ``P_pass ≈ 1``
       (use it as a risk objective for tuning).
+    - ``chunk_size``: with concrete inputs, batches larger than this are processed in
+      chunks of this many plans (one compiled program; memory stays bounded, about
+      ``chunk_size · num_times`` kB). Under ``jit`` the whole batch is one program.
+    - ``progress``: show a tqdm bar over the chunks; by default only when there are 8 or
+      more of them.
 
     **Returns:** ``P_pass`` of shape ``P`` (NaN where the moments are invalid). A start
     inside a polygon gives 0. Differentiable with respect to the plan (velocities and
@@ -473,10 +496,49 @@ def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str 
     else:
         squarings = (DEFAULT_SQUARINGS, DEFAULT_SQUARINGS)
     obstacles = [jax.tree.map(lambda x: jnp.asarray(x, dtype), ob) for ob in obstacles]
-    return _pass_batched(vehicle, plan.velocities, plan.durations, mean0, cov0, obstacles,
-                         squarings=squarings, batch=batch, dtype=jnp.dtype(dtype),
-                         num_times=int(num_times), estimator=estimator,
-                         log_failure=bool(log_failure))
+    kwargs = dict(squarings=squarings, dtype=jnp.dtype(dtype), num_times=int(num_times),
+                  estimator=estimator, log_failure=bool(log_failure))
+    size = int(np.prod(batch, dtype=np.int64))
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) \
+            or chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    leaves = (plan.velocities, plan.durations, mean0, cov0) + tuple(jax.tree.leaves(vehicle))
+    if size <= chunk_size or not _checks.is_concrete(*leaves):
+        return _pass_batched(vehicle, plan.velocities, plan.durations, mean0, cov0,
+                             obstacles, batch=batch, **kwargs)
+    return _pass_chunked(vehicle, plan, mean0, cov0, obstacles, batch, int(chunk_size),
+                         progress, kwargs)
+
+
+def _pass_chunked(vehicle, plan, mean0, cov0, obstacles, batch, chunk, progress, kwargs):
+    """The batch, flattened, in chunks of ``chunk`` plans (the last one padded, so that
+    one compiled program serves all); results gathered on the host."""
+    from tqdm.auto import tqdm
+
+    size = int(np.prod(batch, dtype=np.int64))
+    vehicle_batched = vehicle.damping.ndim > 2
+
+    def flat(x, tail):
+        return np.broadcast_to(np.asarray(x), batch + tail).reshape((size,) + tail)
+
+    m = plan.num_maneuvers
+    parts = [flat(plan.velocities, (m, 3)), flat(plan.durations, (m,)), flat(mean0, (6,)),
+             flat(cov0, (6, 6))]
+    if vehicle_batched:
+        vleaves, vdef = jax.tree.flatten(vehicle)
+        vparts = [flat(x, x.shape[-2:]) for x in vleaves]
+    count = -(-size // chunk)
+    out = np.empty((size,), np.dtype(kwargs["dtype"]))
+    show = count >= 8 if progress is None else bool(progress)
+    for c in tqdm(range(count), desc="pass_probability", unit="chunk", disable=not show):
+        lo, hi = c * chunk, min((c + 1) * chunk, size)
+        take = np.minimum(np.arange(lo, lo + chunk), size - 1)  # pad with the last plan
+        veh = jax.tree.unflatten(vdef, [x[take] for x in vparts]) if vehicle_batched \
+            else vehicle
+        res = _pass_batched(veh, *(p[take] for p in parts), obstacles, batch=(chunk,),
+                            **kwargs)
+        out[lo:hi] = np.asarray(res)[: hi - lo]
+    return jnp.asarray(out.reshape(batch))
 
 
 def pass_probability_from_moments(moments, plan: Plan, obstacles, *, estimator="rice"):

@@ -1,0 +1,104 @@
+"""Planner workloads: a maneuver library scored by composition, pass probability over
+many unique plans in one call, and the chunked path for batches past memory.
+
+- Library: 20 random trims of the paper vehicle, all 20³ = 8000 sequences of 3
+  maneuvers, final-time moments. ``ManeuverLibrary.propagate`` (compositions only)
+  against ``propagate`` on the equivalent plans, in the same run.
+- Risk: ``pass_probability`` of random unique 3-maneuver plans against a wall and a
+  square, one call.
+- Chunked: the same for a large batch in chunks of 4096 plans, with its progress bar;
+  peak resident memory of the process is reported.
+
+    python benchmarks/planner.py                 # writes results/planner.json
+    python benchmarks/planner.py --chunked 1000000
+    python benchmarks/planner.py --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+from _common import environment, random_plans, timed, write_json  # noqa: E402
+
+
+def peak_rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="tiny sizes")
+    parser.add_argument("--risk", type=int, default=10_000, help="plans in one risk call")
+    parser.add_argument("--chunked", type=int, default=100_000,
+                        help="plans for the chunked risk path")
+    parser.add_argument("--out", default=os.path.join(HERE, "results", "planner.json"))
+    args = parser.parse_args(argv)
+    trims, risk_n, chunked_n = (5, 64, 300) if args.quick else (20, args.risk, args.chunked)
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import uncertainty_jax as uj
+    from uncertainty_jax._library import _compose_final
+
+    vehicle = uj.towing_tank()
+    rng = np.random.default_rng(0)
+    vel, dur = random_plans(rng, trims, m=1)
+    library = uj.ManeuverLibrary(vehicle, vel[:, 0], dur[:, 0])
+    seqs = jnp.asarray(library.enumerate(3))
+    plans = library.plan(seqs)
+    ends = plans.total_duration[:, None]
+
+    compose = lambda: _compose_final(library._ops, library.velocities, seqs).cov  # noqa
+    method = lambda: library.propagate(seqs).cov  # noqa: E731
+    direct = lambda: uj.propagate(vehicle, plans, ends).cov  # noqa: E731
+    c_first, c_time = timed(compose, repeat=20)
+    m_first, m_time = timed(method, repeat=20)
+    p_first, p_time = timed(direct, repeat=5)
+    err = float(jnp.max(jnp.abs(compose() - direct())) / jnp.max(jnp.abs(direct())))
+    library_row = {"trims": trims, "sequences": int(seqs.shape[0]),
+                   "compose_seconds": c_time, "method_seconds": m_time,
+                   "propagate_seconds": p_time, "speedup": p_time / c_time,
+                   "max_rel_diff": err}
+    print(f"library: {seqs.shape[0]} sequences, compositions {c_time * 1e3:.2f} ms "
+          f"(method call {m_time * 1e3:.2f} ms) vs propagate {p_time * 1e3:.1f} ms: "
+          f"{p_time / c_time:.0f}x; max rel diff {err:.1e}")
+
+    obstacles = [uj.Segment([2.0, -1.5], [2.0, -0.5]),
+                 uj.Polygon([[3.0, 0.5], [3.5, 0.5], [3.5, 1.0], [3.0, 1.0]])]
+    vel, dur = random_plans(np.random.default_rng(1), risk_n)
+    risk_plans = uj.Plan(vel, dur)
+    r_first, r_time = timed(lambda: uj.pass_probability(vehicle, risk_plans, obstacles,
+                                                        chunk_size=risk_n), repeat=3)
+    print(f"pass_probability, {risk_n} unique plans in one call: {r_time:.2f} s "
+          f"({r_time / risk_n * 1e6:.0f} µs/plan), first call {r_first:.2f} s")
+
+    vel, dur = random_plans(np.random.default_rng(2), chunked_n)
+    before = peak_rss_mb()
+    start = time.perf_counter()
+    out = uj.pass_probability(vehicle, uj.Plan(vel, dur), obstacles)
+    out.block_until_ready()
+    ch_time = time.perf_counter() - start
+    after = peak_rss_mb()
+    print(f"chunked: {chunked_n} plans in {ch_time:.1f} s ({ch_time / chunked_n * 1e6:.0f} "
+          f"µs/plan); peak RSS {after:.0f} MB (before: {before:.0f} MB)")
+    write_json(args.out, {
+        "environment": environment(np.float64), "library": library_row,
+        "risk_one_call": {"plans": risk_n, "seconds": r_time, "first_call_seconds": r_first},
+        "risk_chunked": {"plans": chunked_n, "seconds": ch_time, "chunk_size": 4096,
+                         "peak_rss_mb": after, "peak_rss_mb_before": before,
+                         "finite": bool(np.all(np.isfinite(np.asarray(out))))},
+    })
+
+
+if __name__ == "__main__":
+    main()
