@@ -39,6 +39,8 @@ def main(argv=None):
     parser.add_argument("--risk", type=int, default=10_000, help="plans in one risk call")
     parser.add_argument("--chunked", type=int, default=100_000,
                         help="plans for the chunked risk path")
+    parser.add_argument("--only-chunked", action="store_true",
+                        help="run only the chunked path (so that peak RSS is its own)")
     parser.add_argument("--out", default=os.path.join(HERE, "results", "planner.json"))
     args = parser.parse_args(argv)
     trims, risk_n, chunked_n = (5, 64, 300) if args.quick else (20, args.risk, args.chunked)
@@ -51,6 +53,10 @@ def main(argv=None):
     from uncertainty_jax._library import _compose_final
 
     vehicle = uj.towing_tank()
+    obstacles = [uj.Segment([2.0, -1.5], [2.0, -0.5]),
+                 uj.Polygon([[3.0, 0.5], [3.5, 0.5], [3.5, 1.0], [3.0, 1.0]])]
+    if args.only_chunked:
+        return chunked(uj, vehicle, obstacles, chunked_n, args.out)
     rng = np.random.default_rng(0)
     vel, dur = random_plans(rng, trims, m=1)
     library = uj.ManeuverLibrary(vehicle, vel[:, 0], dur[:, 0])
@@ -73,8 +79,6 @@ def main(argv=None):
           f"(method call {m_time * 1e3:.2f} ms) vs propagate {p_time * 1e3:.1f} ms: "
           f"{p_time / c_time:.0f}x; max rel diff {err:.1e}")
 
-    obstacles = [uj.Segment([2.0, -1.5], [2.0, -0.5]),
-                 uj.Polygon([[3.0, 0.5], [3.5, 0.5], [3.5, 1.0], [3.0, 1.0]])]
     vel, dur = random_plans(np.random.default_rng(1), risk_n)
     risk_plans = uj.Plan(vel, dur)
     r_first, r_time = timed(lambda: uj.pass_probability(vehicle, risk_plans, obstacles,
@@ -82,23 +86,28 @@ def main(argv=None):
     print(f"pass_probability, {risk_n} unique plans in one call: {r_time:.2f} s "
           f"({r_time / risk_n * 1e6:.0f} µs/plan), first call {r_first:.2f} s")
 
-    vel, dur = random_plans(np.random.default_rng(2), chunked_n)
+    row = chunked(uj, vehicle, obstacles, chunked_n, None)
+    write_json(args.out, {
+        "environment": environment(np.float64), "library": library_row,
+        "risk_one_call": {"plans": risk_n, "seconds": r_time, "first_call_seconds": r_first},
+        "risk_chunked": row,
+    })
+
+
+def chunked(uj, vehicle, obstacles, n, out_path):
+    vel, dur = random_plans(np.random.default_rng(2), n)
     before = peak_rss_mb()
     start = time.perf_counter()
     out = uj.pass_probability(vehicle, uj.Plan(vel, dur), obstacles)
     out.block_until_ready()
-    ch_time = time.perf_counter() - start
+    seconds = time.perf_counter() - start
     after = peak_rss_mb()
-    print(f"chunked: {chunked_n} plans in {ch_time:.1f} s ({ch_time / chunked_n * 1e6:.0f} "
-          f"µs/plan); peak RSS {after:.0f} MB (before: {before:.0f} MB)")
-    write_json(args.out, {
-        "environment": environment(np.float64), "library": library_row,
-        "risk_one_call": {"plans": risk_n, "seconds": r_time, "first_call_seconds": r_first},
-        "risk_chunked": {"plans": chunked_n, "seconds": ch_time, "chunk_size": 4096,
-                         "peak_rss_mb": after, "peak_rss_mb_before": before,
-                         "finite": bool(np.all(np.isfinite(np.asarray(out))))},
-    })
+    print(f"chunked: {n} plans in {seconds:.1f} s ({seconds / n * 1e6:.0f} µs/plan); "
+          f"peak RSS {after:.0f} MB (before: {before:.0f} MB)")
+    row = {"plans": n, "seconds": seconds, "chunk_size": 4096, "peak_rss_mb": after,
+           "peak_rss_mb_before": before, "finite": bool(np.all(np.isfinite(np.asarray(out))))}
+    if out_path:
+        write_json(out_path, {"environment": environment(np.float64), "risk_chunked": row})
+    return row
 
 
-if __name__ == "__main__":
-    main()
