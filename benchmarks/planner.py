@@ -111,3 +111,5 @@ def chunked(uj, vehicle, obstacles, n, out_path):
     return row
 
 
+if __name__ == "__main__":
+    main()
