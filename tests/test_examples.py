@@ -88,6 +88,17 @@ def test_pass_accuracy_benchmark_quick(tmp_path):
     assert all(set(r["estimators"]) == {"rice", "poisson", "marginal", "union"} for r in rows)
 
 
+@pytest.mark.slow
+def test_planner_benchmark_quick(tmp_path):
+    out = tmp_path / "pl.json"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "planner.py"), "--quick",
+                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert data["library"]["max_rel_diff"] < 1e-9
+    assert data["risk_chunked"]["finite"]
+
+
 def test_readme_python_examples_run():
     """Every ```python block of the README runs as written, in order, in one namespace."""
     import re
