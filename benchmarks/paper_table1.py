@@ -49,7 +49,6 @@ def main(argv=None):
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
     import uncertainty_jax as uj
     from uncertainty_jax._plotting import corridor_figure
     from uncertainty_jax._risk import pass_probability_from_moments

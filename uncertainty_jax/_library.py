@@ -13,7 +13,6 @@ with no matrix exponential per plan.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import itertools
 
 import jax
@@ -23,7 +22,7 @@ import numpy as np
 from . import _checks
 from ._dynamics import error_dynamics
 from ._linalg import congruence, mv
-from ._plan import Plan, arc, compose, rotation
+from ._plan import Plan, arc, compose
 from ._propagate import Moments, _host_squarings, _rotate_position_block, propagate
 from ._transition import transition
 from ._vehicle import Vehicle

@@ -61,7 +61,7 @@ import numpy as np
 from jax.scipy.special import log_ndtr, ndtr, ndtri
 
 from . import _checks
-from ._obstacles import Polygon, Segment, check_obstacles, edges
+from ._obstacles import Segment, check_obstacles, edges
 from ._plan import Plan
 from ._propagate import _host_squarings, _propagate_batched
 from ._transition import DEFAULT_SQUARINGS
@@ -396,6 +396,17 @@ def _log_exclusive(nu):
     return jnp.where(nu <= knee, head, tail)
 
 
+def _grid_inputs(velocities, durations, num_times):
+    """For one plan on ``linspace(0, T, num_times)``: the reference velocity at each time
+    (left limit on boundaries, as in :func:`propagate`) and the trapezoid weights."""
+    total = jnp.sum(durations)
+    times = jnp.linspace(0.0, 1.0, num_times, dtype=durations.dtype) * total
+    idx = jnp.searchsorted(jnp.cumsum(durations), times, side="left")
+    nu_r = velocities[jnp.clip(idx, 0, durations.shape[0] - 1)]
+    trap = jnp.ones((num_times,), durations.dtype).at[0].set(0.5).at[-1].set(0.5)
+    return nu_r, trap * total / (num_times - 1)
+
+
 @functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "num_times",
                                              "estimator", "log_failure"))
 def _pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squarings,
@@ -409,14 +420,7 @@ def _pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squ
     m = velocities.shape[-2]
     vel = jnp.broadcast_to(velocities.astype(dtype), batch + (m, 3)).reshape(size, m, 3)
     dur = jnp.broadcast_to(durations.astype(dtype), batch + (m,)).reshape(size, m)
-    ends = jnp.cumsum(dur, -1)
-    flat_t = times.reshape(size, num_times)
-    idx = jax.vmap(lambda e, t: jnp.searchsorted(e, t, side="left"))(ends, flat_t)
-    nu_r = jnp.take_along_axis(vel, jnp.clip(idx, 0, m - 1)[..., None], axis=1)
-    # Trapezoid weights in time.
-    step = (total.reshape(size) / (num_times - 1))[:, None]
-    trap = jnp.ones((num_times,), dtype).at[0].set(0.5).at[-1].set(0.5)
-    weights = step * trap
+    nu_r, weights = jax.vmap(_grid_inputs, in_axes=(0, 0, None))(vel, dur, num_times)
     fields = [x.reshape((size,) + x.shape[len(batch):])
               for x in (moments.mean, moments.cov, moments.reference)]
     risk = jax.vmap(_risk_one, in_axes=(0, 0, 0, 0, 0, None, None, None))(
@@ -557,12 +561,8 @@ def pass_probability_from_moments(moments, plan: Plan, obstacles, *, estimator="
     if mean.ndim != 2 or k < 3 or plan.batch_shape != ():
         raise ValueError("moments must be for one plan on an even grid of K >= 3 times")
     dtype = mean.dtype
-    times = jnp.linspace(0.0, 1.0, k, dtype=dtype) * jnp.sum(plan.durations)
-    ends = jnp.cumsum(plan.durations)
-    idx = jnp.clip(jnp.searchsorted(ends, times, side="left"), 0, plan.num_maneuvers - 1)
-    nu_r = jnp.asarray(plan.velocities, dtype)[idx]
-    trap = jnp.ones((k,), dtype).at[0].set(0.5).at[-1].set(0.5)
-    weights = trap * jnp.sum(plan.durations) / (k - 1)
+    nu_r, weights = _grid_inputs(jnp.asarray(plan.velocities, dtype),
+                                 jnp.asarray(plan.durations, dtype), k)
     obstacles = [jax.tree.map(lambda x: jnp.asarray(x, dtype), ob) for ob in obstacles]
     return _risk_one_jit(mean, jnp.asarray(moments.cov, dtype),
                          jnp.asarray(moments.reference, dtype), nu_r, weights, obstacles,
