@@ -24,6 +24,15 @@ def environment(dtype) -> dict:
     }
 
 
+def setup_jax(dtype_name):
+    """Enable float64 when asked (before any array is made); returns (jax, jnp, dtype)."""
+    if dtype_name == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    return jax, jnp, jnp.dtype(dtype_name)
+
+
 def timed(fn, *, repeat=5):
     """(first call incl. compilation, median of ``repeat`` later calls), in seconds.
 

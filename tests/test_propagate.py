@@ -205,8 +205,9 @@ def test_float32_cross_track_std(paper):
 
 
 def test_uniform_grid_path_equals_general_path(tank):
-    """Evenly spaced times take a cheaper path (two operators per maneuver); it must
-    agree with the general per-time path."""
+    """Evenly spaced times take a cheaper path (two operators per maneuver), sorted times
+    skip the sort; both must agree with the general per-time path, also on shuffled
+    times."""
     from uncertainty_jax._propagate import _propagate_flat
     rng = np.random.default_rng(5)
     vel = np.stack([rng.uniform(0.1, 0.5, (6, 4)), rng.uniform(-0.05, 0.05, (6, 4)),
@@ -216,11 +217,18 @@ def test_uniform_grid_path_equals_general_path(tank):
     times = np.linspace(0, 1, 37) * dur.sum(-1, keepdims=True)
     args = (tank, jnp.asarray(vel), jnp.asarray(dur), jnp.asarray(times),
             jnp.zeros((6, 6)), jnp.zeros((6, 6, 6)), (12, 8), False)
-    general = _propagate_flat(*args, uniform=False)
-    uniform = _propagate_flat(*args, uniform=True)
-    assert bool(np.all(uniform.valid))
-    for a, b in [(uniform.mean, general.mean), (uniform.cov, general.cov)]:
-        assert rel_err(a, b) < 1e-12
+    general = _propagate_flat(*args, mode="general")
+    for mode in ("uniform", "sorted"):
+        fast = _propagate_flat(*args, mode=mode)
+        assert bool(np.all(fast.valid))
+        for a, b in [(fast.mean, general.mean), (fast.cov, general.cov),
+                     (fast.reference, general.reference)]:
+            assert rel_err(a, b) < 1e-12
+    perm = rng.permutation(times.shape[-1])
+    shuffled = _propagate_flat(*args[:3], jnp.asarray(times[:, perm]), *args[4:],
+                               mode="general")
+    assert rel_err(shuffled.cov, general.cov[:, perm]) < 1e-12
+    assert rel_err(shuffled.reference, general.reference[:, perm]) < 1e-12
     # The public function picks the uniform path for such times and matches the ODE.
     out = uj.propagate(tank, uj.Plan(vel[0], dur[0]), times[0])
     m_ref, c_ref = ode_moments(tank, vel[0], dur[0], times[0])

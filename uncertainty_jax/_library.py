@@ -23,7 +23,7 @@ from . import _checks
 from ._dynamics import error_dynamics
 from ._linalg import congruence, mv
 from ._plan import Plan, arc, compose
-from ._propagate import Moments, _host_squarings, _rotate_position_block, propagate
+from ._propagate import Moments, _host_squarings, propagate
 from ._transition import transition
 from ._vehicle import Vehicle
 
@@ -153,10 +153,6 @@ def _compose_final(ops, velocities, seq):
         return mean, cov, pose, ok
 
     mean, cov, pose, ok = jax.vmap(one)(flat)
-    psi = pose[:, 2]
-    mean_g = _rotate_position_block(mean, psi, matrix=False)
-    cov_g = _rotate_position_block(cov, psi, matrix=True)
     poison = lambda x: jnp.where(ok.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.nan)  # noqa
     shape = lambda x: poison(x).reshape(batch + (1,) + x.shape[1:])  # noqa: E731
-    return Moments(shape(mean), shape(cov), shape(mean_g), shape(cov_g), shape(pose),
-                   ok.reshape(batch))
+    return Moments(shape(mean), shape(cov), shape(pose), ok.reshape(batch))

@@ -16,7 +16,7 @@ from ._plan import Plan, arc, compose, start_poses
 from ._transition import DEFAULT_SQUARINGS, norm1, squarings_for, transition
 from ._vehicle import Vehicle
 
-_MOMENT_FIELDS = ["mean", "cov", "mean_global", "cov_global", "reference", "valid"]
+_MOMENT_FIELDS = ["mean", "cov", "reference", "valid"]
 
 
 @functools.partial(jax.tree_util.register_dataclass, data_fields=_MOMENT_FIELDS,
@@ -30,20 +30,38 @@ class Moments:
     - ``mean``: ``ē₀``, reference-local, (..., K, 6), ordered
       ``[u_e, v_e, r_e, x_e, y_e, ψ_e]``; ``y_e`` (index 4) is the cross-track error.
     - ``cov``: ``Σ₀``, (..., K, 6, 6).
-    - ``mean_global``: ``ē = J_r ē₀``, (..., K, 6) (23).
-    - ``cov_global``: ``Σ = J_r Σ₀ J_rᵀ``, (..., K, 6, 6) (24).
     - ``reference``: the exact reference pose ``η_r = [X, Y, ψ]``, (..., K, 3).
     - ``valid``: (...) bool. False where the inputs were invalid in a way that could
       only be seen at run time (under ``jit``), or where the static number of doublings
-      was too small; the other fields are NaN there.
+      was too small; every field is NaN there. It is also False where the moments
+      overflowed (an unstable closed loop over a long plan); those entries hold the
+      overflowed values (inf or NaN).
+
+    **Derived** (computed on access, from ``mean``, ``cov`` and ``reference``):
+
+    - ``mean_global``: ``ē = J_r ē₀``, (..., K, 6) (23).
+    - ``cov_global``: ``Σ = J_r Σ₀ J_rᵀ``, (..., K, 6, 6) (24).
+    - ``cross_track_std``: ``sqrt(Σ₀[4, 4])``, (..., K).
+
+    The global-frame fields are not stored: one rotation of two rows and columns is
+    cheap, and storing a second (..., K, 6, 6) array would double the memory traffic of
+    :func:`propagate` (it is bound by memory with many output times).
     """
 
     mean: jax.Array
     cov: jax.Array
-    mean_global: jax.Array
-    cov_global: jax.Array
     reference: jax.Array
     valid: jax.Array
+
+    @property
+    def mean_global(self) -> jax.Array:
+        """``ē = J_r ē₀`` (23), (..., K, 6)."""
+        return _rotate_position_block(self.mean, self.reference[..., 2], matrix=False)
+
+    @property
+    def cov_global(self) -> jax.Array:
+        """``Σ = J_r Σ₀ J_rᵀ`` (24), (..., K, 6, 6)."""
+        return _rotate_position_block(self.cov, self.reference[..., 2], matrix=True)
 
     @property
     def cross_track_std(self) -> jax.Array:
@@ -70,26 +88,70 @@ def _take(table, idx):
     rows = table.shape[0]
     if rows > 8:
         return table[idx]
-    onehot = idx[:, None] == jnp.arange(rows)
+    onehot = jnp.asarray(idx)[..., None] == jnp.arange(rows)
     onehot = onehot.reshape(onehot.shape + (1,) * (table.ndim - 1))
     # where, not a product: a non-finite row must not leak into the others.
-    return jnp.sum(jnp.where(onehot, table[None], 0.0), axis=1)
+    return jnp.sum(jnp.where(onehot, table, 0.0), axis=onehot.ndim - table.ndim)
 
 
-def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings,
-                   uniform):
-    """One plan: velocities (M, 3), durations (M,), times (K,); see :func:`propagate`."""
+def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings, mode):
+    """One plan: velocities (M, 3), durations (M,), times (K,); see :func:`propagate`.
+
+    ``mode`` (static) says what the host knows of ``times``: ``"uniform"`` (increasing and
+    evenly spaced), ``"sorted"`` (non-decreasing) or ``"general"`` (any order).
+    """
     s_full, s_step = squarings
     a0, d, w = error_dynamics(vehicle, velocities)
     dtype = a0.dtype
     num = durations.shape[0]
     ends = jnp.cumsum(durations)
     starts = ends - durations
+    total = ends[-1]
+    tol = 8 * jnp.finfo(dtype).eps * jnp.maximum(total, 1.0)
+    inputs_ok = (
+        jnp.all(jnp.isfinite(velocities)) & jnp.all(jnp.isfinite(durations))
+        & jnp.all(durations >= 0) & jnp.all(jnp.isfinite(times))
+        & jnp.all(times >= -tol) & jnp.all(times <= total + tol)
+    )
 
     # Whole maneuvers, chained with the transition rule (44)-(45): the position error and
     # the covariance are continuous, the velocity error jumps by −Δν_r. Only the start of
     # each maneuver is needed, so the last maneuver's whole-span operator is never formed.
     phi, g, q, ok_full = transition(a0[:-1], d[:-1], w, durations[:-1], s_full)
+
+    # Output times, in increasing order. A time on a boundary belongs to the maneuver
+    # that ends there (left limit); each time is reached from the previous one when both
+    # lie in the same maneuver, else from the start of its maneuver, so every step is
+    # short and the per-maneuver operators are never recomputed for long spans.
+    order = jnp.argsort(times) if mode == "general" else None
+    ts = times if order is None else times[order]
+    idx = jnp.clip(jnp.searchsorted(ends, ts, side="left"), 0, num - 1)
+    tau = jnp.clip(ts - starts[idx], 0.0, durations[idx])
+    same = jnp.concatenate([jnp.zeros((1,), bool), idx[1:] == idx[:-1]])
+    if mode == "uniform":
+        # Evenly spaced times: every step inside a maneuver has the same length, so two
+        # operators per maneuver serve all K times (one for the spacing, one for the
+        # first time after the maneuver's start).
+        first = jnp.zeros((num,), dtype).at[idx].add(jnp.where(same, 0.0, tau))
+        spacing = jnp.full((num,), ts[-1] - ts[0], dtype) / (ts.shape[0] - 1)
+        both = transition(jnp.concatenate([a0, a0]), jnp.concatenate([d, d]), w,
+                          jnp.concatenate([spacing, first]), s_step)
+        step_ops = tuple(x[:num] for x in both[:3])
+        first_ops = tuple(x[num:] for x in both[:3])
+        ok_step = both[3]
+    else:
+        since_prev = jnp.concatenate([ts[:1], ts[1:] - ts[:-1]])
+        step = jnp.where(same, jnp.minimum(since_prev, tau), tau)
+        step_ops = transition(_take(a0, idx), _take(d, idx), w, step, s_step)
+        ok_step = step_ops[3]
+        step_ops = step_ops[:3]
+
+    # Invalid inputs poison the initial state, so that every output is NaN without a
+    # pass over the (K, 6, 6) outputs.
+    ok = inputs_ok & jnp.all(ok_full) & jnp.all(ok_step)
+    mean0 = jnp.where(ok, mean0, jnp.nan)
+    cov0 = jnp.where(ok, cov0, jnp.nan)
+
     jumps = velocities[1:] - velocities[:-1]
     jumps = jnp.concatenate([jumps, jnp.zeros_like(jumps)], axis=-1)
 
@@ -103,76 +165,51 @@ def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings
     start_mean = jnp.concatenate([mean0[None], later_mean])
     start_cov = jnp.concatenate([cov0[None], later_cov])
 
-    # Output times, in increasing order. A time on a boundary belongs to the maneuver
-    # that ends there (left limit); each time is reached from the previous one when both
-    # lie in the same maneuver, else from the start of its maneuver, so every step is
-    # short and the per-maneuver operators are never recomputed for long spans.
-    if uniform:  # increasing by construction: no sort needed
-        order, ts = None, times
-    else:
-        order = jnp.argsort(times)
-        ts = times[order]
-    idx = jnp.clip(jnp.searchsorted(ends, ts, side="left"), 0, num - 1)
-    tau = jnp.clip(ts - starts[idx], 0.0, durations[idx])
-    same = jnp.concatenate([jnp.zeros((1,), bool), idx[1:] == idx[:-1]])
-    if uniform:
-        # Evenly spaced times: every step inside a maneuver has the same length, so two
-        # operators per maneuver serve all K times (one for the spacing, one for the
-        # first time after the maneuver's start).
-        first = jnp.zeros((num,), dtype).at[idx].add(jnp.where(same, 0.0, tau))
-        spacing = jnp.full((num,), ts[-1] - ts[0], dtype) / (ts.shape[0] - 1)
-        both = transition(jnp.concatenate([a0, a0]), jnp.concatenate([d, d]), w,
-                          jnp.concatenate([spacing, first]), s_step)
-        pick = jnp.where(same, idx, idx + num)
-        phi_k, g_k, q_k = (_take(x, pick) for x in both[:3])
-        ok_step = both[3]
-    else:
-        since_prev = jnp.concatenate([ts[:1], ts[1:] - ts[:-1]])
-        step = jnp.where(same, jnp.minimum(since_prev, tau), tau)
-        phi_k, g_k, q_k, ok_step = transition(a0[idx], d[idx], w, step, s_step)
+    if mode == "uniform":
+        # The first time in each maneuver, reached from the maneuver's start.
+        phi_f, g_f, q_f = first_ops
+        fresh_mean = mv(phi_f, start_mean) + g_f
+        fresh_cov = congruence(phi_f, start_cov) + q_f
 
-    def along(carry, op):
-        mean, cov = carry
-        same_k, m_start, c_start, phi_t, g_t, q_t = op
-        mean = jnp.where(same_k, mean, m_start)
-        cov = jnp.where(same_k, cov, c_start)
-        out = (mv(phi_t, mean) + g_t, congruence(phi_t, cov) + q_t)
-        return out, out
+        def along(carry, x):
+            same_k, idx_k = x
+            phi_t, g_t, q_t = (_take(op, idx_k) for op in step_ops)
+            mean = jnp.where(same_k, mv(phi_t, carry[0]) + g_t, _take(fresh_mean, idx_k))
+            cov = jnp.where(same_k, congruence(phi_t, carry[1]) + q_t,
+                            _take(fresh_cov, idx_k))
+            return (mean, cov), (mean, cov)
 
-    init = (mean0, cov0)
-    _, (mean, cov) = jax.lax.scan(
-        along, init, (same, _take(start_mean, idx), _take(start_cov, idx), phi_k, g_k, q_k)
-    )
+        xs = (same, idx)
+    else:
+        def along(carry, x):
+            same_k, idx_k, phi_t, g_t, q_t = x
+            mean = jnp.where(same_k, carry[0], _take(start_mean, idx_k))
+            cov = jnp.where(same_k, carry[1], _take(start_cov, idx_k))
+            out = (mv(phi_t, mean) + g_t, congruence(phi_t, cov) + q_t)
+            return out, out
+
+        xs = (same, idx) + step_ops
+    _, (mean, cov) = jax.lax.scan(along, (mean0, cov0), xs)
     if order is not None:
         inverse = jnp.argsort(order)
         mean, cov, idx, tau = mean[inverse], cov[inverse], idx[inverse], tau[inverse]
 
     pose0 = start_poses(velocities, durations)
-    reference = compose(pose0[idx], arc(velocities[idx], tau))
-    psi = reference[..., 2]
-    mean_global = _rotate_position_block(mean, psi, matrix=False)
-    cov_global = _rotate_position_block(cov, psi, matrix=True)
-
-    total = ends[-1]
-    tol = 8 * jnp.finfo(dtype).eps * jnp.maximum(total, 1.0)
-    valid = (
-        jnp.all(jnp.isfinite(velocities)) & jnp.all(jnp.isfinite(durations))
-        & jnp.all(durations >= 0) & jnp.all(jnp.isfinite(times))
-        & jnp.all(times >= -tol) & jnp.all(times <= total + tol)
-        & jnp.all(ok_full) & jnp.all(ok_step)
-        & jnp.all(jnp.isfinite(mean)) & jnp.all(jnp.isfinite(cov))
-    )
-    poison = lambda x: jnp.where(valid, x, jnp.nan)  # noqa: E731
-    return Moments(poison(mean), poison(cov), poison(mean_global), poison(cov_global),
-                   poison(reference), valid)
+    reference = compose(_take(pose0, idx), arc(_take(velocities, idx), tau))
+    reference = jnp.where(ok, reference, jnp.nan)
+    # A covariance entry overflows only with a diagonal one (|Σᵢⱼ|² <= ΣᵢᵢΣⱼⱼ), so the
+    # diagonal and the mean suffice to detect overflow.
+    finite = (jnp.all(jnp.isfinite(mean))
+              & jnp.all(jnp.isfinite(jnp.diagonal(cov, axis1=-2, axis2=-1))))
+    return Moments(mean, cov, reference, ok & finite)
 
 
-@functools.partial(jax.jit, static_argnames=("squarings", "vehicle_batched", "uniform"))
+@functools.partial(jax.jit, static_argnames=("squarings", "vehicle_batched", "mode"))
 def _propagate_flat(vehicle, velocities, durations, times, mean0, cov0, squarings,
-                    vehicle_batched, uniform=False):
+                    vehicle_batched, mode="general"):
     in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, 0, None, None)
     fn = jax.vmap(_propagate_one, in_axes=in_axes)
-    return fn(vehicle, velocities, durations, times, mean0, cov0, squarings, uniform)
+    return fn(vehicle, velocities, durations, times, mean0, cov0, squarings, mode)
 
 
 def _is_uniform_grid(times) -> bool:
@@ -187,6 +224,16 @@ def _is_uniform_grid(times) -> bool:
     # Steps equal to a few ulps of the times: linspace and arange grids pass.
     tol = 64 * np.finfo(np.asarray(times).dtype).eps * np.maximum(np.abs(t).max(-1), 1.0)
     return bool(np.all(np.abs(gaps - spacing[..., None]) <= tol[..., None]))
+
+
+def _time_mode(times) -> str:
+    """What the host can tell of ``times``: "uniform", "sorted" or "general" (traced)."""
+    if not _checks.is_concrete(times):
+        return "general"
+    if _is_uniform_grid(times):
+        return "uniform"
+    t = np.asarray(times)
+    return "sorted" if bool(np.all(np.diff(t, axis=-1) >= 0)) else "general"
 
 
 def _host_squarings(vehicle, velocities, durations, times):
@@ -296,7 +343,7 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
                 f"times must lie in [0, plan duration]; got times in [{t.min():.6g}, "
                 f"{t.max():.6g}] for plan durations in [{total.min():.6g}, {total.max():.6g}]"
             )
-    uniform = _checks.is_concrete(times) and _is_uniform_grid(times)
+    mode = _time_mode(times)
     if squarings is None:
         leaves = (vehicle.damping, vehicle.input_matrix, vehicle.gains, plan.velocities,
                   plan.durations, times)
@@ -311,12 +358,12 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
 
     return _propagate_batched(vehicle, plan.velocities, plan.durations, times, mean0, cov0,
                               squarings=squarings, batch=batch, dtype=jnp.dtype(dtype),
-                              uniform=uniform)
+                              mode=mode)
 
 
-@functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "uniform"))
+@functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "mode"))
 def _propagate_batched(vehicle, velocities, durations, times, mean0, cov0, *, squarings,
-                       batch, dtype, uniform):
+                       batch, dtype, mode):
     """Broadcast everything to ``batch``, flatten it, run the vmapped core, unflatten.
     All inside one jit, so that a call costs one dispatch whatever the batch shape."""
     size = int(np.prod(batch, dtype=np.int64))
@@ -330,5 +377,5 @@ def _propagate_batched(vehicle, velocities, durations, times, mean0, cov0, *, sq
         vehicle = jax.tree_util.tree_map(lambda x: flat(x, x.shape[-2:]), vehicle)
     out = _propagate_flat(vehicle, flat(velocities, (m, 3)), flat(durations, (m,)),
                           flat(times, times.shape[-1:]), flat(mean0, (6,)),
-                          flat(cov0, (6, 6)), squarings, vehicle_batched, uniform)
+                          flat(cov0, (6, 6)), squarings, vehicle_batched, mode)
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), out)

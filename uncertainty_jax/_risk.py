@@ -415,7 +415,7 @@ def _pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squ
     grid = jnp.linspace(0.0, 1.0, num_times, dtype=dtype)
     times = total[..., None] * grid
     moments = _propagate_batched(vehicle, velocities, durations, times, mean0, cov0,
-                                 squarings=squarings, batch=batch, dtype=dtype, uniform=True)
+                                 squarings=squarings, batch=batch, dtype=dtype, mode="uniform")
     size = int(np.prod(batch, dtype=np.int64))
     m = velocities.shape[-2]
     vel = jnp.broadcast_to(velocities.astype(dtype), batch + (m, 3)).reshape(size, m, 3)

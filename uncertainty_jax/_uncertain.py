@@ -141,7 +141,6 @@ def propagate_uncertain(make_vehicle, nodes, weights, plan, times, initial_mean=
     pad = (1,) * (len(batch) - len(plan.batch_shape))
     stable = jnp.broadcast_to(stable.reshape((num,) + pad + plan.batch_shape), (num,) + batch)
     mean, cov = _aggregate(weights, per_node.mean, per_node.cov)
-    mean_g, cov_g = _aggregate(weights, per_node.mean_global, per_node.cov_global)
     valid = jnp.all(per_node.valid, axis=0) & jnp.all(stable, axis=0)
     if _checks.is_concrete(stable):
         bad = np.nonzero(~np.asarray(stable).reshape(num, -1).all(-1))[0]
@@ -151,4 +150,6 @@ def propagate_uncertain(make_vehicle, nodes, weights, plan, times, initial_mean=
                 f"nodes (indices {bad[:10].tolist()}{' ...' if bad.size > 10 else ''}); "
                 "their variance grows without bound and the aggregate is marked invalid",
                 RuntimeWarning, stacklevel=2)
-    return UncertainMoments(mean, cov, mean_g, cov_g, per_node.reference[0], valid, stable)
+    # The reference does not depend on the vehicle, so the global-frame aggregate is the
+    # rotation of the local one (J_r is the same at every node), derived on access.
+    return UncertainMoments(mean, cov, per_node.reference[0], valid, stable)

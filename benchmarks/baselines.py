@@ -1,0 +1,181 @@
+"""The closed form against the ways people get the same statistics today, in one run.
+
+On the same random 3-maneuver plans of the towing-tank vehicle (see ``_common``):
+
+- **propagate**: batched, jitted ``uncertainty_jax.propagate`` on ``--batch`` plans;
+- **scipy loop**: per plan and maneuver ``scipy.linalg.expm`` + Lyapunov (``throughput``);
+- **solve_ivp**: the mean and variance ODEs (40), (32) integrated per plan with
+  ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-9), the "direct numerical integration"
+  the paper replaces;
+- **Monte Carlo**: ``uncertainty_jax.simulate`` of the nonlinear plant, ``--mc-runs`` runs
+  per plan at dt = 0.01 s (jitted, after compilation), the paper's baseline.
+
+Each case has final-time moments and ``--times`` output times per plan. The roofline
+block times a large float GEMM as this machine's attainable peak and states the
+floating-point work per plan of ``propagate`` (counted from the algorithm, see the
+README), so that the fraction of peak reached can be read off.
+
+    python benchmarks/baselines.py            # writes benchmarks/results/baselines.json
+    python benchmarks/baselines.py --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import environment, random_plans, setup_jax, timed, write_json  # noqa: E402
+from throughput import scipy_final  # noqa: E402
+
+
+def ode_final(vehicle, vel, dur, times, rtol=1e-9):
+    """solve_ivp of ė = A₀e + d, Σ̇ = A₀Σ + ΣA₀ᵀ + W per maneuver, with the jump (44)."""
+    import scipy.integrate as si
+
+    a = np.asarray(vehicle.damping, np.float64)
+    b = np.asarray(vehicle.input_matrix, np.float64)
+    k = np.asarray(vehicle.gains, np.float64)
+    mismatch = a - b @ np.asarray(vehicle.feedforward_inverse) @ np.asarray(
+        vehicle.model_damping)
+    w = np.zeros((6, 6))
+    w[:3, :3] = np.asarray(vehicle.noise)
+    y = np.zeros(42)
+    ends = np.cumsum(dur)
+    # A time on a boundary belongs to the maneuver that ends there, as in propagate.
+    which = np.clip(np.searchsorted(ends, times, side="left"), 0, len(dur) - 1)
+    out = np.zeros((len(times), 42))
+    for j, ((u, v, r), tau) in enumerate(zip(vel, dur)):
+        a0 = np.zeros((6, 6))
+        a0[:3, :3] = a - b @ k[:, :3]
+        a0[:3, 3:] = -b @ k[:, 3:]
+        a0[3:, :3] = np.eye(3)
+        a0[3:, 3:] = np.array([[0, -r, 0], [r, 0, 0], [-v, u, 0]]).T
+        d = np.r_[mismatch @ np.array([u, v, r]), np.zeros(3)]
+
+        def rhs(_, y, a0=a0, d=d):
+            s = y[6:].reshape(6, 6)
+            return np.r_[a0 @ y[:6] + d, (a0 @ s + s @ a0.T + w).ravel()]
+
+        sol = si.solve_ivp(rhs, (0.0, tau), y, method="DOP853", rtol=rtol, atol=1e-14,
+                           dense_output=True)
+        inside = which == j
+        if inside.any():
+            local = np.clip(times[inside] - (ends[j] - tau), 0.0, tau)
+            out[inside] = sol.sol(local).T
+        y = sol.y[:, -1].copy()
+        if j + 1 < len(dur):
+            y[:3] -= vel[j + 1] - vel[j]
+    return out
+
+
+def flops_final_time(num_maneuvers, squarings, degree):
+    """Floating-point work of ``propagate`` per plan, final-time moments, counted from
+    the algorithm (``_transition``): per operator a Horner loop of ``degree - 1`` steps of
+    two 6x6 products, one more product, and ``squarings`` doublings of three products;
+    per maneuver a congruence (two products) for the chaining. A 6x6 product is
+    2·6³ = 432 flops; vector and elementwise work is ignored (a few percent)."""
+    products = num_maneuvers * (2 * (degree - 1) + 1 + 3 * squarings) + 2 * num_maneuvers
+    return products * 432
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=10_000, help="plans for propagate")
+    parser.add_argument("--times", type=int, default=301, help="output times per plan")
+    parser.add_argument("--scipy-plans", type=int, default=200)
+    parser.add_argument("--ode-plans", type=int, default=20)
+    parser.add_argument("--mc-plans", type=int, default=3)
+    parser.add_argument("--mc-runs", type=int, default=1000)
+    parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
+    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, for the tests")
+    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
+                                                      "baselines.json"))
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.batch, args.times, args.scipy_plans, args.ode_plans = 16, 11, 3, 2
+        args.mc_plans, args.mc_runs, args.repeat = 1, 20, 2
+
+    jax, jnp, dtype = setup_jax(args.dtype)
+    import uncertainty_jax as uj
+    from uncertainty_jax._propagate import _host_squarings
+    from uncertainty_jax._transition import taylor_degree
+
+    vehicle = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), uj.towing_tank())
+    vel, dur = random_plans(np.random.default_rng(0), args.batch)
+    plan = uj.Plan(jnp.asarray(vel, dtype), jnp.asarray(dur, dtype))
+    total = dur.sum(-1, keepdims=True)
+    grid = total * np.linspace(0.0, 1.0, args.times)
+    rows = {}
+
+    # The closed form, batched.
+    for case, times in (("final_time", total), ("many_times", grid)):
+        t = jnp.asarray(times, dtype)
+        first, med = timed(lambda: uj.propagate(vehicle, plan, t), repeat=args.repeat)
+        rows[case] = {"propagate_us_per_plan": med / args.batch * 1e6,
+                      "propagate_compile_s": first - med}
+
+    # scipy expm + Lyapunov loop (final time only; its cost is per maneuver).
+    n = min(args.scipy_plans, args.batch)
+    start = time.perf_counter()
+    scipy_final(vehicle, vel[:n], dur[:n])
+    rows["final_time"]["scipy_loop_us_per_plan"] = (time.perf_counter() - start) / n * 1e6
+
+    # solve_ivp of the moment ODEs, per plan; accuracy of propagate against it.
+    n = min(args.ode_plans, args.batch)
+    for case, times in (("final_time", total), ("many_times", grid)):
+        start = time.perf_counter()
+        ref = [ode_final(vehicle, vel[i], dur[i], times[i]) for i in range(n)]
+        rows[case]["solve_ivp_us_per_plan"] = (time.perf_counter() - start) / n * 1e6
+        ours = uj.propagate(vehicle, uj.Plan(plan.velocities[:n], plan.durations[:n]),
+                            jnp.asarray(times[:n], dtype))
+        cov = np.asarray(ours.cov, np.float64).reshape(n, -1, 36)
+        err = max(np.max(np.abs(cov[i] - r[:, 6:])) / np.max(np.abs(r[:, 6:]))
+                  for i, r in enumerate(ref))
+        rows[case]["max_rel_cov_diff_vs_solve_ivp"] = float(err)
+
+    # Monte Carlo of the nonlinear plant, per plan (after compiling for that plan).
+    for case, times in (("final_time", total), ("many_times", grid)):
+        per_plan = []
+        for i in range(min(args.mc_plans, args.batch)):
+            one = uj.Plan(plan.velocities[i], plan.durations[i])
+            ts = jnp.asarray(times[i], dtype)
+            key = jax.random.PRNGKey(i)
+
+            def mc(one=one, ts=ts, key=key):
+                return uj.simulate(vehicle, one, ts, key, args.mc_runs, dt=0.01).statistics()
+
+            per_plan.append(timed(mc, repeat=max(1, args.repeat // 2))[1])
+        rows[case]["monte_carlo_us_per_plan"] = float(np.median(per_plan)) * 1e6
+        rows[case]["monte_carlo_runs"] = args.mc_runs
+
+    for case, row in rows.items():
+        ours = row["propagate_us_per_plan"]
+        for name in ("scipy_loop", "solve_ivp", "monte_carlo"):
+            if f"{name}_us_per_plan" in row:
+                row[f"speedup_vs_{name}"] = row[f"{name}_us_per_plan"] / ours
+        print(case, ", ".join(f"{k} {v:.3g}" for k, v in row.items()))
+
+    # Roofline: the attainable GEMM rate of this device, and the work per plan.
+    size = 256 if args.quick else 2048
+    x = jnp.ones((size, size), dtype)
+    _, gemm = timed(lambda: x @ x, repeat=args.repeat)
+    gemm_gflops = 2 * size**3 / gemm / 1e9
+    s_full, _ = _host_squarings(vehicle, plan.velocities, plan.durations, total)
+    flops = flops_final_time(3, s_full, taylor_degree(dtype))
+    achieved = flops / (rows["final_time"]["propagate_us_per_plan"] * 1e-6) / 1e9
+    roofline = {"gemm_gflops": gemm_gflops, "flops_per_plan_final_time": flops,
+                "squarings": s_full, "taylor_degree": taylor_degree(dtype),
+                "achieved_gflops": achieved, "fraction_of_gemm_peak": achieved / gemm_gflops}
+    print("roofline", ", ".join(f"{k} {v:.3g}" for k, v in roofline.items()))
+    write_json(args.out, {"benchmark": "baselines", **environment(dtype), "batch": args.batch,
+                          "times": args.times, "results": rows, "roofline": roofline})
+
+
+if __name__ == "__main__":
+    main()
