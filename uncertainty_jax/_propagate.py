@@ -11,9 +11,9 @@ import numpy as np
 
 from . import _checks
 from ._dynamics import error_dynamics
-from ._linalg import congruence, mm, mv
+from ._linalg import congruence, mv
 from ._plan import Plan, arc, compose, start_poses
-from ._transition import DEFAULT_SQUARINGS, norm1, squarings_for, transition
+from ._transition import DEFAULT_SQUARINGS, squarings_for, transition
 from ._vehicle import Vehicle
 
 _MOMENT_FIELDS = ["mean", "cov", "reference", "valid"]
