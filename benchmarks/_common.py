@@ -49,6 +49,21 @@ def timed(fn, *, repeat=5):
     return first, float(np.median(runs))
 
 
+def per_item_median(fn, count, *, blocks=5):
+    """Median seconds per item of a host-side loop ``fn(lo, hi)`` over items [lo, hi),
+    timed in ``blocks`` blocks after one warm-up item. The per-plan Python baselines are
+    timed this way: a single pass over a shared machine is too noisy to quote."""
+    fn(0, 1)
+    edges = np.linspace(0, count, blocks + 1).astype(int)
+    per = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        if hi > lo:
+            start = time.perf_counter()
+            fn(lo, hi)
+            per.append((time.perf_counter() - start) / (hi - lo))
+    return float(np.median(per))
+
+
 def random_plans(rng, batch, m=3):
     """Random unique plans of the paper vehicle: speeds 0.1-0.5 m/s, yaw rates within
     ±0.3 rad/s, small sway, durations 2-12 s."""

@@ -24,12 +24,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import environment, random_plans, setup_jax, timed, write_json  # noqa: E402
+from _common import (environment, per_item_median, random_plans, setup_jax,  # noqa: E402
+                     timed, write_json)
 from throughput import scipy_final  # noqa: E402
 
 
@@ -122,16 +122,16 @@ def main(argv=None):
 
     # scipy expm + Lyapunov loop (final time only; its cost is per maneuver).
     n = min(args.scipy_plans, args.batch)
-    start = time.perf_counter()
-    scipy_final(vehicle, vel[:n], dur[:n])
-    rows["final_time"]["scipy_loop_us_per_plan"] = (time.perf_counter() - start) / n * 1e6
+    rows["final_time"]["scipy_loop_us_per_plan"] = 1e6 * per_item_median(
+        lambda lo, hi: scipy_final(vehicle, vel[lo:hi], dur[lo:hi]), n)
 
     # solve_ivp of the moment ODEs, per plan; accuracy of propagate against it.
     n = min(args.ode_plans, args.batch)
     for case, times in (("final_time", total), ("many_times", grid)):
-        start = time.perf_counter()
+        rows[case]["solve_ivp_us_per_plan"] = 1e6 * per_item_median(
+            lambda lo, hi, times=times: [ode_final(vehicle, vel[i], dur[i], times[i])
+                                         for i in range(lo, hi)], n)
         ref = [ode_final(vehicle, vel[i], dur[i], times[i]) for i in range(n)]
-        rows[case]["solve_ivp_us_per_plan"] = (time.perf_counter() - start) / n * 1e6
         ours = uj.propagate(vehicle, uj.Plan(plan.velocities[:n], plan.durations[:n]),
                             jnp.asarray(times[:n], dtype))
         cov = np.asarray(ours.cov, np.float64).reshape(n, -1, 36)

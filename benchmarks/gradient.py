@@ -68,10 +68,14 @@ def main(argv=None):
     vel, dur = random_plans(rng, args.batch)
     vel, dur = jnp.asarray(vel, dtype), jnp.asarray(dur, dtype)
 
+    pick = jnp.zeros((6, 6), dtype).at[4, 4].set(1.0)  # the cross-track variance
+
     def moments_objective(vel, dur):
         end = jnp.sum(dur, -1, keepdims=True)
         out = uj.propagate(vehicle, uj.Plan(vel, dur), end, squarings=10)
-        return jnp.sum(out.cov[..., 0, 4, 4])
+        # A masked sum, not an index: the transpose of a gather is a scatter that XLA
+        # constant-folds at length for big batches.
+        return jnp.sum(out.cov * pick)
 
     compare("moments", moments_objective, vel, dur, args.batch)
 

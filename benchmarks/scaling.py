@@ -42,8 +42,8 @@ def plot(rows, path):
         ax.set_ylabel("µs per plan")
         ax.grid(True, which="both", alpha=0.3)
         ax.set_title(f"cost against {labels[sweep]}")
-        if sweep != "batch":  # linear growth for reference, through the first point
-            ax.loglog(x, [pts[0]["us_per_plan"] * xi / x[0] for xi in x], "k:",
+        if sweep != "batch":  # linear growth for reference, through the last point
+            ax.loglog(x, [pts[-1]["us_per_plan"] * xi / x[-1] for xi in x], "k:",
                       label="linear growth")
         ax.legend()
     fig.suptitle("uncertainty_jax.propagate, towing-tank vehicle, random plans")

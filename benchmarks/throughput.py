@@ -14,12 +14,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import environment, random_plans, timed, write_json  # noqa: E402
+from _common import environment, per_item_median, random_plans, timed, write_json  # noqa: E402,E501
 
 
 def scipy_final(vehicle, velocities, durations):
@@ -111,9 +110,9 @@ def main(argv=None):
 
     # scipy per-plan loop, final-time moments.
     vel, dur = random_plans(rng, args.scipy_plans)
-    start = time.perf_counter()
+    scipy_us = 1e6 * per_item_median(lambda lo, hi: scipy_final(vehicle, vel[lo:hi], dur[lo:hi]),
+                                     args.scipy_plans)
     ref = scipy_final(vehicle, vel, dur)
-    scipy_us = (time.perf_counter() - start) / args.scipy_plans * 1e6
     ours = uj.propagate(vehicle, uj.Plan(vel.astype(dtype), dur.astype(dtype)),
                         dur.sum(-1, keepdims=True).astype(dtype))
     err = max(np.max(np.abs(np.asarray(ours.cov[i, 0]) - c)) / np.max(np.abs(c))

@@ -37,26 +37,27 @@ def test_notebook_executes(notebook):
                             resources={"metadata": {"path": str(ROOT / "notebooks")}}).execute()
 
 
+def _run_quick(tmp_path, script, *extra):
+    """Run ``benchmarks/<script>.py --quick`` in a fresh process; return its JSON."""
+    out = tmp_path / f"{script}.json"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / f"{script}.py"), "--quick",
+                           "--out", str(out), *extra],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return json.loads(out.read_text())
+
+
 @pytest.mark.slow
 def test_throughput_benchmark_quick(tmp_path):
-    out = tmp_path / "t.json"
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "throughput.py"), "--quick",
-                           "--out", str(out)], capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    data = json.loads(out.read_text())
+    data = _run_quick(tmp_path, "throughput")
     assert data["dtype"] == "float64" and data["results"]
     assert data["scipy_max_rel_cov_diff"] < 1e-10
 
 
 @pytest.mark.slow
 def test_paper_fig4_benchmark_quick(tmp_path):
-    out = tmp_path / "f.json"
     png = tmp_path / "f.png"
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "paper_fig4.py"), "--quick",
-                           "--out", str(out), "--png", str(png)],
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    data = json.loads(out.read_text())
+    data = _run_quick(tmp_path, "paper_fig4", "--png", str(png))
     # The Python loop (control.lqr + scipy) and propagate_uncertain agree on the answer.
     ours = [r for r in data["rules"] if r["rule"] == "gauss_hermite" and r["param"] == 2][0]
     assert abs(data["python_loop"]["std"] - ours["std"]) < 1e-9 * ours["std"]
@@ -65,38 +66,55 @@ def test_paper_fig4_benchmark_quick(tmp_path):
 
 @pytest.mark.slow
 def test_paper_table1_benchmark_quick(tmp_path):
-    out = tmp_path / "t1.json"
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "paper_table1.py"),
-                           "--quick", "--out", str(out)],
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    data = json.loads(out.read_text())
+    data = _run_quick(tmp_path, "paper_table1")
     assert 0.8 < data["analytic"]["p_pass"] < 0.95
     assert [r["runs"] for r in data["monte_carlo"]] == [10, 100, 1000]
-    assert (tmp_path / "t1.png").stat().st_size > 10_000
+    assert (tmp_path / "paper_table1.png").stat().st_size > 10_000
 
 
 @pytest.mark.slow
 def test_pass_accuracy_benchmark_quick(tmp_path):
-    out = tmp_path / "pa.json"
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "pass_accuracy.py"),
-                           "--quick", "--out", str(out)],
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    rows = json.loads(out.read_text())["rows"]
+    rows = _run_quick(tmp_path, "pass_accuracy")["rows"]
     assert rows and all(0 <= r["linear_mc"] <= 1 for r in rows)
     assert all(set(r["estimators"]) == {"rice", "poisson", "marginal", "union"} for r in rows)
 
 
 @pytest.mark.slow
 def test_planner_benchmark_quick(tmp_path):
-    out = tmp_path / "pl.json"
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "planner.py"), "--quick",
-                           "--out", str(out)], capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    data = json.loads(out.read_text())
+    data = _run_quick(tmp_path, "planner")
     assert data["library"]["max_rel_diff"] < 1e-9
     assert data["risk_chunked"]["finite"]
+
+
+@pytest.mark.slow
+def test_baselines_benchmark_quick(tmp_path):
+    data = _run_quick(tmp_path, "baselines")
+    for env in ("device", "dtype", "jax", "cpu_count"):
+        assert data[env]
+    final, many = data["results"]["final_time"], data["results"]["many_times"]
+    # The closed form agrees with solve_ivp of the moment ODEs, at both time layouts.
+    assert final["max_rel_cov_diff_vs_solve_ivp"] < 1e-8
+    assert many["max_rel_cov_diff_vs_solve_ivp"] < 1e-8
+    for row in (final, many):
+        assert row["propagate_us_per_plan"] > 0 and row["monte_carlo_us_per_plan"] > 0
+    roof = data["roofline"]
+    assert roof["gemm_gflops"] > 0 and roof["flops_per_plan_final_time"] > 10_000
+
+
+@pytest.mark.slow
+def test_scaling_benchmark_quick(tmp_path):
+    data = _run_quick(tmp_path, "scaling")
+    sweeps = {r["sweep"] for r in data["results"]}
+    assert sweeps == {"batch", "maneuvers", "times"}
+    assert all(r["us_per_plan"] > 0 for r in data["results"])
+    assert (tmp_path / "scaling.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_gradient_benchmark_quick(tmp_path):
+    rows = _run_quick(tmp_path, "gradient")["results"]
+    assert [r["objective"] for r in rows] == ["moments", "risk"]
+    assert all(r["grad_finite"] and r["grad_over_forward"] > 0 for r in rows)
 
 
 def test_readme_python_examples_run():

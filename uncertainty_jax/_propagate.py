@@ -228,6 +228,8 @@ def _is_uniform_grid(times) -> bool:
 
 def _time_mode(times) -> str:
     """What the host can tell of ``times``: "uniform", "sorted" or "general" (traced)."""
+    if times.shape[-1] == 1:
+        return "sorted"  # one time per plan, e.g. the final time, even under jit
     if not _checks.is_concrete(times):
         return "general"
     if _is_uniform_grid(times):

@@ -111,6 +111,8 @@ def transition(a, d, w, tau, squarings: int):
         phi = eye + psi
         return 2.0 * psi + mm(psi, psi), g + mv(phi, g), sym(q + mm(mm(phi, q), mt(phi)))
 
-    psi, g, q = jax.lax.fori_loop(0, squarings, double, (psi, g, q))
+    # Rematerialised under reverse-mode AD: the backward pass keeps only (Ψ, g, Q) per
+    # doubling and recomputes the products, which measures faster than storing them.
+    psi, g, q = jax.lax.fori_loop(0, squarings, jax.checkpoint(double), (psi, g, q))
     ok = norm1(a) * tau <= THETA * 2.0**squarings * (1 + 1e-6)
     return eye + psi, g, q, ok
