@@ -73,14 +73,15 @@ def ode_final(vehicle, vel, dur, times, rtol=1e-9):
     return out
 
 
-def flops_final_time(num_maneuvers, squarings, degree):
+def flops_final_time(num_maneuvers, squarings, degree_q, degree_p):
     """Floating-point work of ``propagate`` per plan, final-time moments, counted from
-    the algorithm (``_transition``): per operator a Horner loop of ``degree - 1`` steps of
-    two 6x6 products, one more product, and ``squarings`` doublings of three products;
-    per maneuver a congruence (two products) for the chaining. A 6x6 product is
-    2·6³ = 432 flops; vector and elementwise work is ignored (a few percent)."""
-    products = num_maneuvers * (2 * (degree - 1) + 1 + 3 * squarings) + 2 * num_maneuvers
-    return products * 432
+    the algorithm (``_transition``): per operator two Horner loops of ``degree_q - 1``
+    and ``degree_p - 1`` steps of one 6x6 product, one more product, and ``squarings``
+    doublings of three products; per maneuver a congruence (two products) for the
+    chaining. A 6x6 product is 2·6³ = 432 flops; vector and elementwise work is ignored
+    (a few percent)."""
+    per_operator = (degree_q - 1) + (degree_p - 1) + 1 + 3 * squarings
+    return (num_maneuvers * per_operator + 2 * num_maneuvers) * 432
 
 
 def main(argv=None):
@@ -167,10 +168,11 @@ def main(argv=None):
     _, gemm = timed(lambda: x @ x, repeat=args.repeat)
     gemm_gflops = 2 * size**3 / gemm / 1e9
     s_full, _ = _host_squarings(vehicle, plan.velocities, plan.durations, total)
-    flops = flops_final_time(3, s_full, taylor_degree(dtype))
+    degree_q, degree_p = taylor_degree(dtype), taylor_degree(dtype, contraction=1.0)
+    flops = flops_final_time(3, s_full, degree_q, degree_p)
     achieved = flops / (rows["final_time"]["propagate_us_per_plan"] * 1e-6) / 1e9
     roofline = {"gemm_gflops": gemm_gflops, "flops_per_plan_final_time": flops,
-                "squarings": s_full, "taylor_degree": taylor_degree(dtype),
+                "squarings": s_full, "taylor_degree_q": degree_q, "taylor_degree_p": degree_p,
                 "achieved_gflops": achieved, "fraction_of_gemm_peak": achieved / gemm_gflops}
     print("roofline", ", ".join(f"{k} {v:.3g}" for k, v in roofline.items()))
     write_json(args.out, {"benchmark": "baselines", **environment(dtype), "batch": args.batch,

@@ -253,3 +253,18 @@ def test_batched_vehicles_broadcast_against_plans(tank, paper):
         np.testing.assert_allclose(np.asarray(out.cov[i]), np.asarray(ref.cov), atol=1e-16)
     # Doubling the noise intensity scales the covariance by 4 from zero initial moments.
     assert rel_err(out.cov[1], 4 * np.asarray(out.cov[0])) < 1e-12
+
+
+def test_packed_symmetric_round_trip_and_exact_symmetry(tank, paper):
+    """The time path carries covariances as their upper triangle; the unpacked result is
+    exactly symmetric and equals the input."""
+    from uncertainty_jax._linalg import pack_sym, unpack_sym
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(4, 7, 6, 6))
+    x = x + np.swapaxes(x, -1, -2)
+    v = pack_sym(jnp.asarray(x))
+    assert v.shape == (4, 7, 21)
+    np.testing.assert_array_equal(np.asarray(unpack_sym(v, 6)), x)
+    out = uj.propagate(tank, paper, np.linspace(0.0, 30.0, 31))
+    cov = np.asarray(out.cov)
+    np.testing.assert_array_equal(cov, np.swapaxes(cov, -1, -2))

@@ -32,6 +32,22 @@ def sym(x):
     return 0.5 * (x + mt(x))
 
 
+def pack_sym(x):
+    """Upper triangle of symmetric ``x`` (..., n, n), row by row: (..., n(n+1)/2)."""
+    n = x.shape[-1]
+    return jnp.concatenate([x[..., i, i:] for i in range(n)], axis=-1)
+
+
+def unpack_sym(v, n: int):
+    """Inverse of :func:`pack_sym`: the symmetric (..., n, n) matrix."""
+    start = [i * n - i * (i - 1) // 2 for i in range(n)]  # where row i's triangle starts
+    rows = []
+    for i in range(n):
+        left = [v[..., start[j] + i - j, None] for j in range(i)]  # (j, i) for j < i
+        rows.append(jnp.concatenate(left + [v[..., start[i]:start[i] + n - i]], axis=-1))
+    return jnp.stack(rows, axis=-2)
+
+
 def congruence(phi, sigma):
     """``phi @ sigma @ phiᵀ``, symmetrised."""
     return sym(mm(mm(phi, sigma), mt(phi)))

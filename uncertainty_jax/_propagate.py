@@ -11,7 +11,7 @@ import numpy as np
 
 from . import _checks
 from ._dynamics import error_dynamics
-from ._linalg import congruence, mv
+from ._linalg import congruence, mv, pack_sym, unpack_sym
 from ._plan import Plan, arc, compose, start_poses
 from ._transition import DEFAULT_SQUARINGS, squarings_for, transition
 from ._vehicle import Vehicle
@@ -125,7 +125,8 @@ def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings
     # short and the per-maneuver operators are never recomputed for long spans.
     order = jnp.argsort(times) if mode == "general" else None
     ts = times if order is None else times[order]
-    idx = jnp.clip(jnp.searchsorted(ends, ts, side="left"), 0, num - 1)
+    # compare_all: one fused comparison for the few maneuver ends, no search loop.
+    idx = jnp.clip(jnp.searchsorted(ends, ts, side="left", method="compare_all"), 0, num - 1)
     tau = jnp.clip(ts - starts[idx], 0.0, durations[idx])
     same = jnp.concatenate([jnp.zeros((1,), bool), idx[1:] == idx[:-1]])
     if mode == "uniform":
@@ -177,7 +178,7 @@ def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings
             mean = jnp.where(same_k, mv(phi_t, carry[0]) + g_t, _take(fresh_mean, idx_k))
             cov = jnp.where(same_k, congruence(phi_t, carry[1]) + q_t,
                             _take(fresh_cov, idx_k))
-            return (mean, cov), (mean, cov)
+            return (mean, cov), (mean, pack_sym(cov))
 
         xs = (same, idx)
     else:
@@ -186,10 +187,14 @@ def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings
             mean = jnp.where(same_k, carry[0], _take(start_mean, idx_k))
             cov = jnp.where(same_k, carry[1], _take(start_cov, idx_k))
             out = (mv(phi_t, mean) + g_t, congruence(phi_t, cov) + q_t)
-            return out, out
+            return out, (out[0], pack_sym(out[1]))
 
         xs = (same, idx) + step_ops
+    # The scan stacks its outputs time-major and XLA then moves them plan-major: the
+    # covariances travel as their 21 upper-triangle entries, not 36, and are unpacked
+    # once at the end (the time path is bound by this data movement).
     _, (mean, cov) = jax.lax.scan(along, (mean0, cov0), xs)
+    cov = unpack_sym(cov, cov0.shape[-1])
     if order is not None:
         inverse = jnp.argsort(order)
         mean, cov, idx, tau = mean[inverse], cov[inverse], idx[inverse], tau[inverse]

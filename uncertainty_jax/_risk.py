@@ -61,6 +61,7 @@ import numpy as np
 from jax.scipy.special import log_ndtr, ndtr, ndtri
 
 from . import _checks
+from ._linalg import mm, mt, mv
 from ._obstacles import Segment, check_obstacles, edges
 from ._plan import Plan
 from ._propagate import _host_squarings, _propagate_batched
@@ -121,10 +122,12 @@ def _position_moments(mean, cov, reference, nu_r, jitter):
                        jnp.stack([zero, zero, zero, zero, one, zero], -1)], -2)
     sel_v = jnp.stack([jnp.stack([one, zero, zero, zero, zero, -v_r], -1),
                        jnp.stack([zero, one, zero, zero, zero, u_r], -1)], -2)
-    h = jnp.concatenate([rot @ sel_p, rot @ sel_v], axis=-2)  # (K, 4, 6)
-    m = jnp.concatenate([reference[:, :2], (rot @ nu_r[:, :2, None])[..., 0]], -1)
-    m = m + (h @ mean[..., None])[..., 0]
-    p = h @ cov @ jnp.swapaxes(h, -1, -2)
+    # Products as fused broadcast-reduces (``_linalg``): a batched ``@`` of these tiny
+    # matrices is one library call per matrix on XLA's CPU backend.
+    h = jnp.concatenate([mm(rot, sel_p), mm(rot, sel_v)], axis=-2)  # (K, 4, 6)
+    m = jnp.concatenate([reference[:, :2], mv(rot, nu_r[:, :2])], -1)
+    m = m + mv(h, mean)
+    p = mm(mm(h, cov), mt(h))
     p = 0.5 * (p + jnp.swapaxes(p, -1, -2)) + jitter * jnp.eye(4, dtype=p.dtype)
     return m, p
 
@@ -140,9 +143,9 @@ def _log_crossing_rate(m, p, a, u, n, length, kappa):
     zeros = jnp.zeros_like(n)
     rows = jnp.stack([jnp.concatenate([n, zeros], -1), jnp.concatenate([u, zeros], -1),
                       jnp.concatenate([zeros, n], -1)], -2)  # (K, 3, 4): s, τ, ṡ
-    offset = jnp.stack([n @ a, u @ a, jnp.zeros_like(n[:, 0])], -1)
-    mu = jnp.einsum("kij,kj->ki", rows, m) - offset
-    c = rows @ p @ jnp.swapaxes(rows, -1, -2)  # (K, 3, 3)
+    offset = jnp.stack([jnp.sum(n * a, -1), jnp.sum(u * a, -1), jnp.zeros_like(n[:, 0])], -1)
+    mu = mv(rows, m) - offset
+    c = mm(mm(rows, p), mt(rows))  # (K, 3, 3)
     vs = c[:, 0, 0]
     log_density = -0.5 * mu[:, 0] ** 2 / vs - 0.5 * jnp.log(_TWO_PI * vs)
     # Condition (τ, ṡ) on s = 0.
@@ -222,7 +225,7 @@ def _log_exit_bound(m, p, vertices):
     edge = jnp.roll(vertices, -1, axis=-2) - vertices
     normal = jnp.stack([edge[..., 1], -edge[..., 0]], -1)  # outward for CCW
     normal = normal / jnp.linalg.norm(normal, axis=-1, keepdims=True)
-    sigma = jnp.sqrt(jnp.einsum("kvi,kij,kvj->kv", normal, p, normal))
+    sigma = jnp.sqrt(jnp.sum(mv(p[:, None], normal) * normal, -1))
     depth = jnp.sum(normal * (vertices - m[:, None, :]), -1) / sigma
     return jax.scipy.special.logsumexp(log_ndtr(-depth), axis=-1)
 
@@ -245,9 +248,9 @@ def _segment_side(m, p, a, u, n, length):
       the mean comes back.
     """
     rel = m[:, :2] - a
-    s = rel @ n
-    tau = rel @ u
-    sigma = jnp.sqrt(jnp.einsum("i,kij,j->k", n, p[:, :2, :2], n))
+    s = jnp.sum(rel * n, -1)
+    tau = jnp.sum(rel * u, -1)
+    sigma = jnp.sqrt(jnp.sum(mv(p[:, :2, :2], n) * n, -1))
     clear = jnp.abs(s) >= 3.0 * sigma
     sign = jnp.where(s >= 0, 1.0, -1.0)
     outside = (tau < 0) | (tau > length)
@@ -401,7 +404,7 @@ def _grid_inputs(velocities, durations, num_times):
     (left limit on boundaries, as in :func:`propagate`) and the trapezoid weights."""
     total = jnp.sum(durations)
     times = jnp.linspace(0.0, 1.0, num_times, dtype=durations.dtype) * total
-    idx = jnp.searchsorted(jnp.cumsum(durations), times, side="left")
+    idx = jnp.searchsorted(jnp.cumsum(durations), times, side="left", method="compare_all")
     nu_r = velocities[jnp.clip(idx, 0, durations.shape[0] - 1)]
     trap = jnp.ones((num_times,), durations.dtype).at[0].set(0.5).at[-1].set(0.5)
     return nu_r, trap * total / (num_times - 1)

@@ -14,7 +14,9 @@ when a closed-loop eigenvalue λ and the duration make ``|λ|τ`` large (the exp
 1. **Scale.** ``h = τ / 2^s`` with ``‖A₀‖₁ h ≤ θ``.
 2. **Taylor at h.** ``Ψ_h = e^{A₀h} − I``, ``g_h`` and ``Q_h`` from their series
    ``Σ (A₀h)^k/(k+1)!`` and ``Σ h^{k+1}/(k+1)! L^k(W)`` with ``L(X) = A₀X + XA₀ᵀ``,
-   by Horner's rule. No division by anything.
+   by Horner's rule. No division by anything. The ``Q`` series contracts like
+   ``‖L h‖ <= 2θ`` and the other like ``θ``, so each gets its own degree (12 and 10 in
+   float64).
 3. **Double.** ``s`` times, with ``Φ = I + Ψ``:
    ``Q ← Q + Φ Q Φᵀ``, ``g ← g + Φ g``, ``Ψ ← 2Ψ + Ψ²``.
    These are the semigroup identities for ``2h``; every term is bounded (``Q`` only adds
@@ -43,11 +45,15 @@ THETA = 0.125
 DEFAULT_SQUARINGS = 24
 
 
-def taylor_degree(dtype) -> int:
-    """Series degree m with truncation ``(2θ)^m/(m+1)!`` below the dtype's epsilon."""
+def taylor_degree(dtype, *, contraction: float = 2.0) -> int:
+    """Series degree m with truncation ``(cθ)^m/(m+1)!`` below the dtype's epsilon.
+
+    ``contraction`` c is 2 for the ``Q`` series (``‖L‖ <= 2‖A₀‖``) and 1 for the series
+    of ``Ψ`` and ``g``, which therefore needs a lower degree.
+    """
     eps = float(jnp.finfo(dtype).eps)
     m = 1
-    while (2 * THETA) ** m / math.factorial(m + 1) > eps / 8:
+    while (contraction * THETA) ** m / math.factorial(m + 1) > eps / 8:
         m += 1
     return m
 
@@ -85,7 +91,8 @@ def transition(a, d, w, tau, squarings: int):
     """
     n = a.shape[-1]
     dtype = a.dtype
-    m = taylor_degree(dtype)
+    m_q = taylor_degree(dtype)
+    m_p = taylor_degree(dtype, contraction=1.0)
     eye = jnp.eye(n, dtype=dtype)
     h = (tau / 2.0**squarings)[..., None, None]
     ah = a * h
@@ -93,15 +100,18 @@ def transition(a, d, w, tau, squarings: int):
     # Loops rather than Python unrolling: XLA compiles them once and, on CPU, runs them
     # faster than the unrolled chain (whose fusions recompute shared operands).
 
-    def horner(i, pr):
-        # P = Σ_{k<m} (A₀h)^k/(k+1)!, so Ψ = A₀h P and g = h P d;
-        # R = Σ_{k<m} h^k/(k+1)! L^k(W), Q = h R, with L(X) = A₀X + (A₀X)ᵀ for symmetric X.
-        p, r = pr
-        k = (m - i).astype(dtype)
+    def horner_q(i, r):
+        # R = Σ_{k<m_q} h^k/(k+1)! L^k(W), Q = h R, with L(X) = A₀X + (A₀X)ᵀ for
+        # symmetric X.
         ar = mm(ah, r)
-        return eye + mm(ah, p) / k, w + (ar + mt(ar)) / k
+        return w + (ar + mt(ar)) / (m_q - i).astype(dtype)
 
-    p, r = jax.lax.fori_loop(0, m - 1, horner, (jnp.broadcast_to(eye, a.shape), w))
+    def horner_p(i, p):
+        # P = Σ_{k<m_p} (A₀h)^k/(k+1)!, so Ψ = A₀h P and g = h P d.
+        return eye + mm(ah, p) / (m_p - i).astype(dtype)
+
+    r = jax.lax.fori_loop(0, m_q - 1, horner_q, w)
+    p = jax.lax.fori_loop(0, m_p - 1, horner_p, jnp.broadcast_to(eye, a.shape))
     psi = mm(ah, p)
     g = h[..., 0] * mv(p, d)
     q = h * r
