@@ -64,6 +64,29 @@ def per_item_median(fn, count, *, blocks=5):
     return float(np.median(per))
 
 
+def numpy_error_dynamics(vehicle):
+    """A plain-numpy ``(A₀, d, W)`` of (27), (39), (43) for the per-plan baselines, written
+    independently of the library: returns ``f(velocity) -> (A₀, d)`` and ``W``."""
+    a = np.asarray(vehicle.damping, np.float64)
+    b = np.asarray(vehicle.input_matrix, np.float64)
+    k = np.asarray(vehicle.gains, np.float64)
+    mismatch = a - b @ np.asarray(vehicle.feedforward_inverse, np.float64) @ np.asarray(
+        vehicle.model_damping, np.float64)
+    w = np.zeros((6, 6))
+    w[:3, :3] = np.asarray(vehicle.noise, np.float64)
+
+    def at(velocity):
+        u, v, r = (float(x) for x in velocity)
+        a0 = np.zeros((6, 6))
+        a0[:3, :3] = a - b @ k[:, :3]
+        a0[:3, 3:] = -b @ k[:, 3:]
+        a0[3:, :3] = np.eye(3)
+        a0[3:, 3:] = np.array([[0, -r, 0], [r, 0, 0], [-v, u, 0]]).T
+        return a0, np.r_[mismatch @ np.array([u, v, r]), np.zeros(3)]
+
+    return at, w
+
+
 def random_plans(rng, batch, m=3):
     """Random unique plans of the paper vehicle: speeds 0.1-0.5 m/s, yaw rates within
     ±0.3 rad/s, small sway, durations 2-12 s."""

@@ -28,8 +28,8 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import (environment, per_item_median, random_plans, setup_jax,  # noqa: E402
-                     timed, write_json)
+from _common import (environment, numpy_error_dynamics, per_item_median,  # noqa: E402
+                     random_plans, setup_jax, timed, write_json)
 from throughput import scipy_final  # noqa: E402
 
 
@@ -37,25 +37,14 @@ def ode_final(vehicle, vel, dur, times, rtol=1e-9):
     """solve_ivp of ė = A₀e + d, Σ̇ = A₀Σ + ΣA₀ᵀ + W per maneuver, with the jump (44)."""
     import scipy.integrate as si
 
-    a = np.asarray(vehicle.damping, np.float64)
-    b = np.asarray(vehicle.input_matrix, np.float64)
-    k = np.asarray(vehicle.gains, np.float64)
-    mismatch = a - b @ np.asarray(vehicle.feedforward_inverse) @ np.asarray(
-        vehicle.model_damping)
-    w = np.zeros((6, 6))
-    w[:3, :3] = np.asarray(vehicle.noise)
+    dynamics, w = numpy_error_dynamics(vehicle)
     y = np.zeros(42)
     ends = np.cumsum(dur)
     # A time on a boundary belongs to the maneuver that ends there, as in propagate.
     which = np.clip(np.searchsorted(ends, times, side="left"), 0, len(dur) - 1)
     out = np.zeros((len(times), 42))
-    for j, ((u, v, r), tau) in enumerate(zip(vel, dur)):
-        a0 = np.zeros((6, 6))
-        a0[:3, :3] = a - b @ k[:, :3]
-        a0[:3, 3:] = -b @ k[:, 3:]
-        a0[3:, :3] = np.eye(3)
-        a0[3:, 3:] = np.array([[0, -r, 0], [r, 0, 0], [-v, u, 0]]).T
-        d = np.r_[mismatch @ np.array([u, v, r]), np.zeros(3)]
+    for j, (nu, tau) in enumerate(zip(vel, dur)):
+        a0, d = dynamics(nu)
 
         def rhs(_, y, a0=a0, d=d):
             s = y[6:].reshape(6, 6)

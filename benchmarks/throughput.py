@@ -18,7 +18,8 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import environment, per_item_median, random_plans, timed, write_json  # noqa: E402,E501
+from _common import (environment, numpy_error_dynamics, per_item_median,  # noqa: E402
+                     random_plans, timed, write_json)
 
 
 def scipy_final(vehicle, velocities, durations):
@@ -26,24 +27,15 @@ def scipy_final(vehicle, velocities, durations):
     the Lyapunov steady state (valid for a Hurwitz A₀)."""
     import scipy.linalg as sl
 
-    a = np.asarray(vehicle.damping)
-    b = np.asarray(vehicle.input_matrix)
-    k = np.asarray(vehicle.gains)
-    mismatch = a - b @ np.asarray(vehicle.feedforward_inverse) @ np.asarray(vehicle.model_damping)
-    w = np.zeros((6, 6))
-    w[:3, :3] = np.asarray(vehicle.noise)
+    dynamics, w = numpy_error_dynamics(vehicle)
     out = []
     for vel, dur in zip(velocities, durations):
         mean, cov = np.zeros(6), np.zeros((6, 6))
-        for j, ((u, v, r), tau) in enumerate(zip(vel, dur)):
-            a0 = np.zeros((6, 6))
-            a0[:3, :3] = a - b @ k[:, :3]
-            a0[:3, 3:] = -b @ k[:, 3:]
-            a0[3:, :3] = np.eye(3)
-            a0[3:, 3:] = np.array([[0, -r, 0], [r, 0, 0], [-v, u, 0]]).T
+        for j, (nu, tau) in enumerate(zip(vel, dur)):
+            a0, d = dynamics(nu)
             aug = np.zeros((7, 7))
             aug[:6, :6] = a0
-            aug[:6, 6] = np.r_[mismatch @ np.array([u, v, r]), np.zeros(3)]
+            aug[:6, 6] = d
             e = sl.expm(aug * tau)
             phi = e[:6, :6]
             x = sl.solve_continuous_lyapunov(a0, -w)
