@@ -58,7 +58,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import log_ndtr, ndtr, ndtri
+from jax.scipy.special import log_ndtr, ndtri
 
 from . import _checks
 from ._linalg import mm, mt, mv
@@ -75,6 +75,7 @@ _CLIP = 36.0       # standard deviations at which far tails are clipped
 _TWO_PI = 2.0 * math.pi
 _SQRT_2PI = math.sqrt(_TWO_PI)
 _HALF_LOG_2PI = 0.5 * math.log(_TWO_PI)
+_INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _RESOLVED = 1e-6   # below this P(outside), the per-time estimators use the exit bound
 
 
@@ -82,6 +83,14 @@ def _leggauss01(n, dtype):
     """Gauss-Legendre nodes and weights on [0, 1]."""
     x, w = np.polynomial.legendre.leggauss(n)
     return jnp.asarray(0.5 * (x + 1.0), dtype), jnp.asarray(0.5 * w, dtype)
+
+
+def _ndtr(x):
+    """Φ(x) = erfc(−x/√2)/2: the same accuracy as ``jax.scipy.special.ndtr`` (relative in
+    the lower tail, absolute above), from one ``erfc`` instead of an ``erf``, an ``erfc``
+    and selects; three to four times faster on CPU, and the risk evaluates it millions
+    of times."""
+    return 0.5 * jax.lax.erfc(-x * _INV_SQRT2)
 
 
 def _log1mexp(x):
@@ -102,7 +111,7 @@ def _log_ndtr_diff(a, b):
 def _log_h(z):
     """log E[(X + z)⁺] for X ~ N(0, 1), i.e. log(φ(z) + zΦ(z)); asymptotic below −8."""
     zd = jnp.maximum(z, -8.0)
-    direct = jnp.log(jnp.exp(-0.5 * zd**2) / _SQRT_2PI + zd * ndtr(zd))
+    direct = jnp.log(jnp.exp(-0.5 * zd**2) / _SQRT_2PI + zd * _ndtr(zd))
     za = jnp.minimum(z, -8.0)
     iz2 = 1.0 / za**2
     series = iz2 * (1.0 - 3.0 * iz2 * (1.0 - 5.0 * iz2 * (1.0 - 7.0 * iz2)))
@@ -162,7 +171,7 @@ def _log_crossing_rate(m, p, a, u, n, length, kappa):
     lo, hi = jnp.where(flip, -hi_z, lo_z), jnp.where(flip, -lo_z, hi_z)
     lo, hi = jnp.clip(lo, -_CLIP, _CLIP), jnp.clip(hi, -_CLIP, _CLIP)
     x, w = _leggauss01(_TAU_NODES, m.dtype)
-    plo, phi = ndtr(lo), ndtr(hi)
+    plo, phi = _ndtr(lo), _ndtr(hi)
     zeta = ndtri(jnp.clip(plo[:, None] + (phi - plo)[:, None] * x,
                           jnp.finfo(m.dtype).tiny, 1.0 - jnp.finfo(m.dtype).epsneg))
     zeta = jnp.where(flip[:, None], -zeta, zeta)
@@ -192,7 +201,7 @@ def _region_probability(m, p, vertices):
     e1 = jnp.roll(z1, -1, axis=-1) - z1
     e2 = jnp.roll(z2, -1, axis=-1) - z2
     # Integrate over u = Φ(z₁), split at the vertices: exact for a constant chord.
-    brk = ndtr(jnp.sort(z1, axis=-1))
+    brk = _ndtr(jnp.sort(z1, axis=-1))
     x, w = _leggauss01(_CHORD_NODES, m.dtype)
     width = brk[:, 1:] - brk[:, :-1]  # (K, V-1)
     info = jnp.finfo(m.dtype)
@@ -209,7 +218,7 @@ def _region_probability(m, p, vertices):
     is_upper = ((e1 < 0) & ~steep)[:, None, None, :]
     lower = jnp.max(jnp.where(is_lower, line, -big), axis=-1)
     upper = jnp.min(jnp.where(is_upper, line, big), axis=-1)
-    chord = jnp.maximum(ndtr(upper) - ndtr(lower), 0.0)
+    chord = jnp.maximum(_ndtr(upper) - _ndtr(lower), 0.0)
     q = jnp.minimum(jnp.sum(width * jnp.sum(w * chord, axis=-1), axis=-1), 1.0)
     # log P(outside). Where the quadrature resolves it, log(1 − q); deep inside, the
     # exit bound (tight there), so that the gradient still points out of the region.
