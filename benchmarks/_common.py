@@ -24,6 +24,17 @@ def environment(dtype) -> dict:
     }
 
 
+def add_suite_args(parser, name):
+    """The options every timing script shares: --dtype, --repeat, --quick and --out
+    (default ``benchmarks/results/<name>.json``)."""
+    parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
+    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, for the tests")
+    parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(
+        __file__)), "results", f"{name}.json"))
+    return parser
+
+
 def setup_jax(dtype_name):
     """Enable float64 when asked (before any array is made); returns (jax, jnp, dtype)."""
     if dtype_name == "float64":

@@ -28,7 +28,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import (environment, numpy_error_dynamics, per_item_median,  # noqa: E402
+from _common import (add_suite_args, environment, numpy_error_dynamics, per_item_median,  # noqa: E402
                      random_plans, setup_jax, timed, write_json)
 from throughput import scipy_final  # noqa: E402
 
@@ -81,11 +81,7 @@ def main(argv=None):
     parser.add_argument("--ode-plans", type=int, default=20)
     parser.add_argument("--mc-plans", type=int, default=3)
     parser.add_argument("--mc-runs", type=int, default=1000)
-    parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
-    parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--quick", action="store_true", help="tiny sizes, for the tests")
-    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
-                                                      "baselines.json"))
+    add_suite_args(parser, "baselines")
     args = parser.parse_args(argv)
     if args.quick:
         args.batch, args.times, args.scipy_plans, args.ode_plans = 16, 11, 3, 2

@@ -25,7 +25,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import environment, random_plans, setup_jax, timed, write_json  # noqa: E402
+from _common import add_suite_args, environment, random_plans, setup_jax, timed, write_json  # noqa: E402
 from paper_table1 import WALL  # noqa: E402
 
 
@@ -33,11 +33,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=10_000)
     parser.add_argument("--risk-batch", type=int, default=256)
-    parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
-    parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--quick", action="store_true", help="tiny sizes, for the tests")
-    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
-                                                      "gradient.json"))
+    add_suite_args(parser, "gradient")
     args = parser.parse_args(argv)
     if args.quick:
         args.batch, args.risk_batch, args.repeat = 8, 2, 2

@@ -22,7 +22,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import environment, random_plans, setup_jax, timed, write_json  # noqa: E402
+from _common import add_suite_args, environment, random_plans, setup_jax, timed, write_json  # noqa: E402
 
 
 def plot(rows, path):
@@ -59,11 +59,7 @@ def main(argv=None):
     parser.add_argument("--maneuvers", type=int, nargs="+", default=[1, 2, 5, 10, 20, 50])
     parser.add_argument("--times", type=int, nargs="+", default=[1, 10, 100, 301, 1000])
     parser.add_argument("--sweep-batch", type=int, default=1000)
-    parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
-    parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--quick", action="store_true", help="tiny sizes, for the tests")
-    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
-                                                      "scaling.json"))
+    add_suite_args(parser, "scaling")
     args = parser.parse_args(argv)
     if args.quick:
         args.batches, args.maneuvers, args.times = [1, 4], [1, 2], [1, 5]

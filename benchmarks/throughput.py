@@ -18,8 +18,8 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import (environment, numpy_error_dynamics, per_item_median,  # noqa: E402
-                     random_plans, timed, write_json)
+from _common import (add_suite_args, environment, numpy_error_dynamics, per_item_median,  # noqa: E402
+                     random_plans, setup_jax, timed, write_json)
 
 
 def scipy_final(vehicle, velocities, durations):
@@ -79,24 +79,15 @@ def main(argv=None):
     parser.add_argument("--times-batch", type=int, default=1000,
                         help="plans in the many-output-times case")
     parser.add_argument("--scipy-plans", type=int, default=300)
-    parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
-    parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--quick", action="store_true", help="tiny sizes, for the tests")
-    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
-                                                      "throughput.json"))
+    add_suite_args(parser, "throughput")
     args = parser.parse_args(argv)
     if args.quick:
         args.batches, args.times, args.times_batch, args.scipy_plans, args.repeat = (
             [1, 8], 11, 4, 4, 2)
 
-    import jax
-
-    if args.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
+    jax, jnp, dtype = setup_jax(args.dtype)
     import uncertainty_jax as uj
 
-    dtype = jnp.dtype(args.dtype)
     vehicle = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), uj.towing_tank())
     rng = np.random.default_rng(0)
 
