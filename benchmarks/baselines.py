@@ -13,7 +13,9 @@ On the same random 3-maneuver plans of the towing-tank vehicle (see ``_common``)
 Each case has final-time moments and ``--times`` output times per plan. The roofline
 block times a large float GEMM as this machine's attainable peak and states the
 floating-point work per plan of ``propagate`` (counted from the algorithm, see the
-README), so that the fraction of peak reached can be read off.
+README), so that the fraction of peak reached can be read off. The floors block measures
+XLA's rate for one batched 6x6 product and for writing the output, and from them the
+least time that ``propagate``'s products and output could take here (``floors``).
 
     python benchmarks/baselines.py            # writes benchmarks/results/baselines.json
     python benchmarks/baselines.py --quick
@@ -71,6 +73,50 @@ def flops_final_time(num_maneuvers, squarings, degree_q, degree_p):
     (a few percent)."""
     per_operator = (degree_q - 1) + (degree_p - 1) + 1 + 3 * squarings
     return (num_maneuvers * per_operator + 2 * num_maneuvers) * 432
+
+
+def products_many_times(num_maneuvers, num_times, s_full, s_step, degree_q, degree_p):
+    """6x6 products of ``propagate`` per plan for ``num_times`` evenly spaced times:
+    whole-maneuver operators for all but the last maneuver, two operators per maneuver
+    for the spacing and the first time after its start, and per time one congruence
+    (two products); the chaining adds two per maneuver."""
+    def per(s):
+        return (degree_q - 1) + (degree_p - 1) + 1 + 3 * s
+    return ((num_maneuvers - 1) * per(s_full) + 2 * num_maneuvers * per(s_step)
+            + 2 * num_times + 2 * num_maneuvers)
+
+
+def floors(jax, jnp, dtype, batch, times, repeat):
+    """What XLA on this device can do for the two pieces that ``propagate`` is made of,
+    measured apart from it:
+
+    - ``product_ns``: one batched 6x6 product per plan, as the library writes it
+      (``_linalg.mm`` in a Horner-like loop of 20 steps over ``batch`` matrices);
+    - ``fill_gbps``: the rate of writing a fresh array of the size of the many-times
+      output, (batch, times, 6, 6).
+
+    Multiplying the product count of the algorithm by ``product_ns``, and the output size
+    by the fill rate, gives a floor on ``propagate``'s cost on this device with XLA: the
+    time that the products and the output alone take, with no other work at all."""
+    from uncertainty_jax._linalg import mm
+
+    steps = 20
+    rng = np.random.default_rng(1)
+    a = jnp.asarray(0.1 * rng.standard_normal((batch, 6, 6)), dtype)
+    eye = jnp.eye(6, dtype=dtype)
+
+    @jax.jit
+    def chain(a):
+        return jax.lax.fori_loop(0, steps, lambda i, p: eye + mm(a, p) / (steps - i), a)
+
+    _, t_chain = timed(lambda: chain(a), repeat=repeat)
+    shape = (batch, times, 6, 6)
+    fill = jax.jit(lambda x: jnp.broadcast_to(x, shape) + 0.0)
+    one = jnp.ones((6, 6), dtype)
+    _, t_fill = timed(lambda: fill(one), repeat=repeat)
+    nbytes = float(np.prod(shape)) * jnp.dtype(dtype).itemsize
+    return {"product_ns": t_chain / (steps * batch) * 1e9, "fill_gbps": nbytes / t_fill / 1e9,
+            "output_bytes_per_plan_many_times": nbytes / batch}
 
 
 def main(argv=None):
@@ -160,8 +206,23 @@ def main(argv=None):
                 "squarings": s_full, "taylor_degree_q": degree_q, "taylor_degree_p": degree_p,
                 "achieved_gflops": achieved, "fraction_of_gemm_peak": achieved / gemm_gflops}
     print("roofline", ", ".join(f"{k} {v:.3g}" for k, v in roofline.items()))
+
+    # Floors: the products and the output alone, at XLA's measured rates on this device.
+    floor = floors(jax, jnp, dtype, args.batch, args.times, args.repeat)
+    _, s_step = _host_squarings(vehicle, plan.velocities, plan.durations, grid)
+    many = products_many_times(3, args.times, s_full, s_step, degree_q, degree_p)
+    write_us = floor["output_bytes_per_plan_many_times"] / (floor["fill_gbps"] * 1e9) * 1e6
+    floor.update({
+        "products_per_plan_final_time": flops // 432, "products_per_plan_many_times": many,
+        "final_time_floor_us": flops // 432 * floor["product_ns"] * 1e-3,
+        "many_times_products_us": many * floor["product_ns"] * 1e-3,
+        "many_times_output_write_us": write_us,
+        "many_times_floor_us": many * floor["product_ns"] * 1e-3 + write_us,
+    })
+    print("floors", ", ".join(f"{k} {v:.3g}" for k, v in floor.items()))
     write_json(args.out, {"benchmark": "baselines", **environment(dtype), "batch": args.batch,
-                          "times": args.times, "results": rows, "roofline": roofline})
+                          "times": args.times, "results": rows, "roofline": roofline,
+                          "floors": floor})
 
 
 if __name__ == "__main__":
