@@ -99,6 +99,12 @@ def test_baselines_benchmark_quick(tmp_path):
         assert row["propagate_us_per_plan"] > 0 and row["monte_carlo_us_per_plan"] > 0
     roof = data["roofline"]
     assert roof["gemm_gflops"] > 0 and roof["flops_per_plan_final_time"] > 10_000
+    floor = data["floors"]
+    assert floor["product_ns"] > 0 and floor["fill_gbps"] > 0
+    assert floor["products_per_plan_final_time"] * 432 == roof["flops_per_plan_final_time"]
+    # Every output time costs at least its congruence (two products).
+    assert floor["products_per_plan_many_times"] > 2 * data["times"]
+    assert floor["many_times_floor_us"] > floor["many_times_products_us"] > 0
 
 
 @pytest.mark.slow
