@@ -119,10 +119,13 @@ def transition(a, d, w, tau, squarings: int):
     def double(_, state):
         psi, g, q = state
         phi = eye + psi
-        return 2.0 * psi + mm(psi, psi), g + mv(phi, g), sym(q + mm(mm(phi, q), mt(phi)))
+        # Q is symmetrised once, after the loop: the skew part that rounding adds per
+        # doubling stays at the level of ε‖Q‖, and the separate transpose-and-add fusion
+        # per doubling cost about a tenth of the final-time time (measured side by side).
+        return 2.0 * psi + mm(psi, psi), g + mv(phi, g), q + mm(mm(phi, q), mt(phi))
 
     # Rematerialised under reverse-mode AD: the backward pass keeps only (Ψ, g, Q) per
     # doubling and recomputes the products, which measures faster than storing them.
     psi, g, q = jax.lax.fori_loop(0, squarings, jax.checkpoint(double), (psi, g, q))
     ok = norm1(a) * tau <= THETA * 2.0**squarings * (1 + 1e-6)
-    return eye + psi, g, q, ok
+    return eye + psi, g, sym(q), ok
