@@ -130,6 +130,26 @@ def test_batched_equals_loop_and_composes_with_jit_and_vmap(tank):
     np.testing.assert_allclose(mapped.reshape(2, 3), out, rtol=1e-10)
 
 
+def test_blocked_forward_pass_equals_single_plans_and_forward_mode_matches_fd(tank, paper):
+    # 70 plans: one full block of the forward pass (64) and a remainder of 6.
+    rng = np.random.default_rng(3)
+    vel = np.asarray(paper.velocities) * rng.uniform(0.95, 1.05, (70, 3, 1))
+    dur = np.broadcast_to(np.asarray(paper.durations), (70, 3))
+    obs = [lib(WALL), lib(SQUARE)]
+    out = uj.pass_probability(tank, uj.Plan(vel, dur), obs)
+    single = jax.jit(lambda v, d: uj.pass_probability(tank, uj.Plan(v, d), obs))
+    loop = np.array([float(single(vel[i], dur[i])) for i in range(70)])
+    np.testing.assert_allclose(out, loop, rtol=1e-10, atol=1e-14)
+    # Forward mode (the blocked pass defines its derivative through the plain vmap).
+    direction = rng.standard_normal((3, 3)) * np.array([1.0, 0.0, 1.0])
+    f = lambda v: uj.pass_probability(tank, uj.Plan(v, paper.durations), obs)  # noqa: E731
+    _, tangent = jax.jvp(f, (jnp.asarray(paper.velocities),), (jnp.asarray(direction),))
+    h = 1e-5
+    v0 = np.asarray(paper.velocities)
+    fd = (float(f(v0 + h * direction)) - float(f(v0 - h * direction))) / (2 * h)
+    assert abs(float(tangent) - fd) <= 1e-5 * max(1.0, abs(fd))
+
+
 def test_float32_agrees_with_float64(tank, paper):
     f32 = lambda x: jax.tree.map(lambda y: jnp.asarray(y, jnp.float32), x)  # noqa: E731
     for ob in (WALL, SQUARE, TIP):

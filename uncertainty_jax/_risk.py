@@ -419,6 +419,35 @@ def _grid_inputs(velocities, durations, num_times):
     return nu_r, trap * total / (num_times - 1)
 
 
+_RISK_BLOCK = 64  # plans per block of the forward pass (see _risk_rows)
+
+
+def _risk_vmapped(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure):
+    return jax.vmap(_risk_one, in_axes=(0, 0, 0, 0, 0, None, None, None))(
+        mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7))
+def _risk_rows(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure):
+    """:func:`_risk_one` over the leading (plan) axis.
+
+    The forward pass runs in blocks of ``_RISK_BLOCK`` plans (``lax.map``), so that its
+    (plans, edges, times, nodes) intermediates stay in cache: 5-15 % faster from 10³
+    plans on this CPU (``benchmarks/README.md``). Derivatives go through the plain
+    ``vmap`` (the JVP rule below), because reverse mode through the blocked loop stacks
+    its residuals and measured 1.75× slower.
+    """
+    block = max(1, min(mean.shape[0], _RISK_BLOCK))
+    return jax.lax.map(lambda xs: _risk_one(*xs, obstacles, estimator, log_failure),
+                       (mean, cov, reference, nu_r, weights), batch_size=block)
+
+
+@_risk_rows.defjvp
+def _risk_rows_jvp(estimator, log_failure, primals, tangents):
+    return jax.jvp(lambda *args: _risk_vmapped(*args, estimator, log_failure), primals,
+                   tangents)
+
+
 @functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "num_times",
                                              "estimator", "log_failure"))
 def _pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squarings,
@@ -435,8 +464,7 @@ def _pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squ
     nu_r, weights = jax.vmap(_grid_inputs, in_axes=(0, 0, None))(vel, dur, num_times)
     fields = [x.reshape((size,) + x.shape[len(batch):])
               for x in (moments.mean, moments.cov, moments.reference)]
-    risk = jax.vmap(_risk_one, in_axes=(0, 0, 0, 0, 0, None, None, None))(
-        *fields, nu_r, weights, obstacles, estimator, log_failure)
+    risk = _risk_rows(*fields, nu_r, weights, obstacles, estimator, log_failure)
     risk = jnp.where(moments.valid.reshape(size), risk, jnp.nan)
     return risk.reshape(batch)
 
