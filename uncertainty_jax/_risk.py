@@ -64,7 +64,7 @@ from . import _checks
 from ._linalg import mm, mt, mv
 from ._obstacles import Segment, check_obstacles, edges
 from ._plan import Plan
-from ._propagate import _host_squarings, _propagate_batched
+from ._propagate import _host_squarings, _propagate_one
 from ._transition import DEFAULT_SQUARINGS
 from ._vehicle import Vehicle
 
@@ -419,53 +419,76 @@ def _grid_inputs(velocities, durations, num_times):
     return nu_r, trap * total / (num_times - 1)
 
 
-_RISK_BLOCK = 64  # plans per block of the forward pass (see _risk_rows)
+_BLOCK = 64  # plans per block of the forward pass (see _pass_rows)
 
 
-def _risk_vmapped(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure):
-    return jax.vmap(_risk_one, in_axes=(0, 0, 0, 0, 0, None, None, None))(
-        mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure)
+def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings, num_times,
+              estimator, log_failure):
+    """One plan: the moments on the risk grid, then :func:`_risk_one`."""
+    times = jnp.sum(durations) * jnp.linspace(0.0, 1.0, num_times, dtype=durations.dtype)
+    moments = _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings,
+                             "uniform")
+    nu_r, weights = _grid_inputs(velocities, durations, num_times)
+    risk = _risk_one(moments.mean, moments.cov, moments.reference, nu_r, weights, obstacles,
+                     estimator, log_failure)
+    return jnp.where(moments.valid, risk, jnp.nan)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7))
-def _risk_rows(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure):
-    """:func:`_risk_one` over the leading (plan) axis.
+def _pass_vmapped(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_batched,
+                  squarings, num_times, estimator, log_failure):
+    in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, None)
+    return jax.vmap(lambda *a: _pass_one(*a, squarings, num_times, estimator, log_failure),
+                    in_axes=in_axes)(vehicle, velocities, durations, mean0, cov0, obstacles)
 
-    The forward pass runs in blocks of ``_RISK_BLOCK`` plans (``lax.map``), so that its
-    (plans, edges, times, nodes) intermediates stay in cache: 5-15 % faster from 10³
-    plans on this CPU (``benchmarks/README.md``). Derivatives go through the plain
-    ``vmap`` (the JVP rule below), because reverse mode through the blocked loop stacks
-    its residuals and measured 1.75× slower.
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7, 8, 9, 10))
+def _pass_rows(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_batched,
+               squarings, num_times, estimator, log_failure):
+    """:func:`_pass_one` over the leading (plan) axis of the flattened batch.
+
+    The forward pass runs in blocks of ``_BLOCK`` plans (``lax.map``): the moments on the
+    grid, (block, times, 6, 6), and the per-time crossing intermediates, (block, edges,
+    times, nodes), then stay in cache instead of passing through memory between fusions
+    (``benchmarks/README.md``). Derivatives go through the plain ``vmap`` (the JVP rule
+    below), because reverse mode through the blocked loop stacks its residuals and
+    measured 1.75× slower.
     """
-    block = max(1, min(mean.shape[0], _RISK_BLOCK))
-    return jax.lax.map(lambda xs: _risk_one(*xs, obstacles, estimator, log_failure),
-                       (mean, cov, reference, nu_r, weights), batch_size=block)
+    block = max(1, min(velocities.shape[0], _BLOCK))
+    rows = (velocities, durations, mean0, cov0) + ((vehicle,) if vehicle_batched else ())
+
+    def one(xs):
+        veh = xs[4] if vehicle_batched else vehicle
+        return _pass_one(veh, *xs[:4], obstacles, squarings, num_times, estimator,
+                         log_failure)
+
+    return jax.lax.map(one, rows, batch_size=block)
 
 
-@_risk_rows.defjvp
-def _risk_rows_jvp(estimator, log_failure, primals, tangents):
-    return jax.jvp(lambda *args: _risk_vmapped(*args, estimator, log_failure), primals,
-                   tangents)
+@_pass_rows.defjvp
+def _pass_rows_jvp(vehicle_batched, squarings, num_times, estimator, log_failure, primals,
+                   tangents):
+    return jax.jvp(lambda *args: _pass_vmapped(*args, vehicle_batched, squarings, num_times,
+                                               estimator, log_failure), primals, tangents)
 
 
 @functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "num_times",
                                              "estimator", "log_failure"))
 def _pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squarings,
                   batch, dtype, num_times, estimator, log_failure):
-    total = jnp.broadcast_to(jnp.sum(durations.astype(dtype), -1), batch)
-    grid = jnp.linspace(0.0, 1.0, num_times, dtype=dtype)
-    times = total[..., None] * grid
-    moments = _propagate_batched(vehicle, velocities, durations, times, mean0, cov0,
-                                 squarings=squarings, batch=batch, dtype=dtype, mode="uniform")
     size = int(np.prod(batch, dtype=np.int64))
+
+    def flat(x, tail):
+        return jnp.broadcast_to(x.astype(dtype), batch + tail).reshape((size,) + tail)
+
     m = velocities.shape[-2]
-    vel = jnp.broadcast_to(velocities.astype(dtype), batch + (m, 3)).reshape(size, m, 3)
-    dur = jnp.broadcast_to(durations.astype(dtype), batch + (m,)).reshape(size, m)
-    nu_r, weights = jax.vmap(_grid_inputs, in_axes=(0, 0, None))(vel, dur, num_times)
-    fields = [x.reshape((size,) + x.shape[len(batch):])
-              for x in (moments.mean, moments.cov, moments.reference)]
-    risk = _risk_rows(*fields, nu_r, weights, obstacles, estimator, log_failure)
-    risk = jnp.where(moments.valid.reshape(size), risk, jnp.nan)
+    vehicle_batched = vehicle.damping.ndim > 2
+    if vehicle_batched:
+        vehicle = jax.tree_util.tree_map(lambda x: flat(x, x.shape[-2:]), vehicle)
+    else:
+        vehicle = jax.tree_util.tree_map(lambda x: x.astype(dtype), vehicle)
+    risk = _pass_rows(vehicle, flat(velocities, (m, 3)), flat(durations, (m,)),
+                      flat(mean0, (6,)), flat(cov0, (6, 6)), obstacles, vehicle_batched,
+                      squarings, num_times, estimator, log_failure)
     return risk.reshape(batch)
 
 
