@@ -368,21 +368,33 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
                               mode=mode)
 
 
+def _flat(x, tail, batch, dtype):
+    """``x`` as ``dtype``, broadcast to ``batch + tail`` and flattened to (size,) + tail."""
+    size = int(np.prod(batch, dtype=np.int64))
+    return jnp.broadcast_to(x.astype(dtype), batch + tail).reshape((size,) + tail)
+
+
+def _flat_inputs(vehicle, velocities, durations, mean0, cov0, batch, dtype):
+    """The plan-batch inputs broadcast to ``batch`` and flattened to one leading axis;
+    the vehicle only where it has batch axes of its own. Returns
+    ``(vehicle, vehicle_batched, velocities, durations, mean0, cov0)``."""
+    vehicle_batched = vehicle.damping.ndim > 2
+    if vehicle_batched:
+        vehicle = jax.tree_util.tree_map(lambda x: _flat(x, x.shape[-2:], batch, dtype),
+                                         vehicle)
+    m = velocities.shape[-2]
+    return (vehicle, vehicle_batched, _flat(velocities, (m, 3), batch, dtype),
+            _flat(durations, (m,), batch, dtype), _flat(mean0, (6,), batch, dtype),
+            _flat(cov0, (6, 6), batch, dtype))
+
+
 @functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "mode"))
 def _propagate_batched(vehicle, velocities, durations, times, mean0, cov0, *, squarings,
                        batch, dtype, mode):
     """Broadcast everything to ``batch``, flatten it, run the vmapped core, unflatten.
     All inside one jit, so that a call costs one dispatch whatever the batch shape."""
-    size = int(np.prod(batch, dtype=np.int64))
-
-    def flat(x, tail):
-        return jnp.broadcast_to(x.astype(dtype), batch + tail).reshape((size,) + tail)
-
-    m = velocities.shape[-2]
-    vehicle_batched = vehicle.damping.ndim > 2
-    if vehicle_batched:
-        vehicle = jax.tree_util.tree_map(lambda x: flat(x, x.shape[-2:]), vehicle)
-    out = _propagate_flat(vehicle, flat(velocities, (m, 3)), flat(durations, (m,)),
-                          flat(times, times.shape[-1:]), flat(mean0, (6,)),
-                          flat(cov0, (6, 6)), squarings, vehicle_batched, mode)
+    vehicle, vehicle_batched, vel, dur, mean0, cov0 = _flat_inputs(
+        vehicle, velocities, durations, mean0, cov0, batch, dtype)
+    out = _propagate_flat(vehicle, vel, dur, _flat(times, times.shape[-1:], batch, dtype),
+                          mean0, cov0, squarings, vehicle_batched, mode)
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), out)

@@ -64,7 +64,7 @@ from . import _checks
 from ._linalg import mm, mt, mv
 from ._obstacles import Segment, check_obstacles, edges
 from ._plan import Plan
-from ._propagate import _host_squarings, _propagate_one
+from ._propagate import _flat_inputs, _host_squarings, _propagate_one
 from ._transition import DEFAULT_SQUARINGS
 from ._vehicle import Vehicle
 
@@ -475,20 +475,10 @@ def _pass_rows_jvp(vehicle_batched, squarings, num_times, estimator, log_failure
                                              "estimator", "log_failure"))
 def _pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squarings,
                   batch, dtype, num_times, estimator, log_failure):
-    size = int(np.prod(batch, dtype=np.int64))
-
-    def flat(x, tail):
-        return jnp.broadcast_to(x.astype(dtype), batch + tail).reshape((size,) + tail)
-
-    m = velocities.shape[-2]
-    vehicle_batched = vehicle.damping.ndim > 2
-    if vehicle_batched:
-        vehicle = jax.tree_util.tree_map(lambda x: flat(x, x.shape[-2:]), vehicle)
-    else:
-        vehicle = jax.tree_util.tree_map(lambda x: x.astype(dtype), vehicle)
-    risk = _pass_rows(vehicle, flat(velocities, (m, 3)), flat(durations, (m,)),
-                      flat(mean0, (6,)), flat(cov0, (6, 6)), obstacles, vehicle_batched,
-                      squarings, num_times, estimator, log_failure)
+    vehicle, vehicle_batched, *rows = _flat_inputs(vehicle, velocities, durations, mean0,
+                                                   cov0, batch, dtype)
+    risk = _pass_rows(vehicle, *rows, obstacles, vehicle_batched, squarings, num_times,
+                      estimator, log_failure)
     return risk.reshape(batch)
 
 
