@@ -409,14 +409,15 @@ def _log_exclusive(nu):
 
 
 def _grid_inputs(velocities, durations, num_times):
-    """For one plan on ``linspace(0, T, num_times)``: the reference velocity at each time
-    (left limit on boundaries, as in :func:`propagate`) and the trapezoid weights."""
+    """For one plan on ``linspace(0, T, num_times)``: the times, the reference velocity
+    at each (left limit on boundaries, as in :func:`propagate`) and the trapezoid
+    weights."""
     total = jnp.sum(durations)
     times = jnp.linspace(0.0, 1.0, num_times, dtype=durations.dtype) * total
     idx = jnp.searchsorted(jnp.cumsum(durations), times, side="left", method="compare_all")
     nu_r = velocities[jnp.clip(idx, 0, durations.shape[0] - 1)]
     trap = jnp.ones((num_times,), durations.dtype).at[0].set(0.5).at[-1].set(0.5)
-    return nu_r, trap * total / (num_times - 1)
+    return times, nu_r, trap * total / (num_times - 1)
 
 
 _BLOCK = 64  # plans per block of the forward pass (see _pass_rows)
@@ -425,10 +426,9 @@ _BLOCK = 64  # plans per block of the forward pass (see _pass_rows)
 def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings, num_times,
               estimator, log_failure):
     """One plan: the moments on the risk grid, then :func:`_risk_one`."""
-    times = jnp.sum(durations) * jnp.linspace(0.0, 1.0, num_times, dtype=durations.dtype)
+    times, nu_r, weights = _grid_inputs(velocities, durations, num_times)
     moments = _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings,
                              "uniform")
-    nu_r, weights = _grid_inputs(velocities, durations, num_times)
     risk = _risk_one(moments.mean, moments.cov, moments.reference, nu_r, weights, obstacles,
                      estimator, log_failure)
     return jnp.where(moments.valid, risk, jnp.nan)
@@ -614,8 +614,8 @@ def pass_probability_from_moments(moments, plan: Plan, obstacles, *, estimator="
     if mean.ndim != 2 or k < 3 or plan.batch_shape != ():
         raise ValueError("moments must be for one plan on an even grid of K >= 3 times")
     dtype = mean.dtype
-    nu_r, weights = _grid_inputs(jnp.asarray(plan.velocities, dtype),
-                                 jnp.asarray(plan.durations, dtype), k)
+    _, nu_r, weights = _grid_inputs(jnp.asarray(plan.velocities, dtype),
+                                    jnp.asarray(plan.durations, dtype), k)
     obstacles = [jax.tree.map(lambda x: jnp.asarray(x, dtype), ob) for ob in obstacles]
     return _risk_one_jit(mean, jnp.asarray(moments.cov, dtype),
                          jnp.asarray(moments.reference, dtype), nu_r, weights, obstacles,
