@@ -76,7 +76,9 @@ def test_polyline_hits_edge_cases():
 def test_rice_matches_linear_model_monte_carlo(tank, paper, obstacle):
     frac, se = linear_pass_mc(tank, paper.velocities, paper.durations, [obstacle],
                               20000, 0.02, seed=7)
-    est = {e: float(uj.pass_probability(tank, paper, [lib(obstacle)], estimator=e))
+    # The linearised model is these estimators' exact target: the paper's linearisation.
+    est = {e: float(uj.pass_probability(tank, paper, [lib(obstacle)], estimator=e,
+                                        linearization="reference"))
            for e in ("rice", "poisson", "marginal", "union")}
     assert 0.8 < frac < 0.97  # the scenario is informative
     assert abs(est["rice"] - frac) < 0.01 + 4 * se, (est, frac, se)
@@ -99,7 +101,7 @@ def test_wall_tangent_to_the_mean_path(tank, paper):
     wall = ("segment", [4.367, 0.0], [4.367, 2.5])
     frac, se = linear_pass_mc(tank, paper.velocities, paper.durations, [wall], 10000,
                               0.02, seed=3)
-    p = float(uj.pass_probability(tank, paper, [lib(wall)]))
+    p = float(uj.pass_probability(tank, paper, [lib(wall)], linearization="reference"))
     assert 0.0 < p < 0.5 and 0.0 < frac < 0.5
     assert abs(p - frac) < 0.03 + 4 * se
 
@@ -170,6 +172,10 @@ def _fd(f, x, h=1e-5):
 
 
 def test_gradients_match_finite_differences(tank, paper):
+    # Durations off the round numbers: where a risk-grid time falls exactly on a maneuver
+    # end, the extended propagation's grid steps split differently on either side, and
+    # its derivative is one-sided there (a kink of the discretisation's size).
+    paper = uj.Plan(paper.velocities, jnp.asarray([10.02, 9.97, 10.01]))
     obs = [lib(WALL), lib(SQUARE)]
     f_vel = lambda v: uj.pass_probability(tank, uj.Plan(v, paper.durations), obs)  # noqa
     f_dur = lambda d: uj.pass_probability(tank, uj.Plan(paper.velocities, d), obs)  # noqa

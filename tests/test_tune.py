@@ -10,7 +10,7 @@ def test_tunes_the_paper_plan_past_a_wall(tank, paper):
     wall = uj.Segment([4.455, 0.0], [4.455, 2.5])
     goal = np.array([1.315, 3.957])  # where plan (48) ends
     p0 = float(uj.pass_probability(tank, paper, [wall]))
-    assert 0.75 < p0 < 0.85  # infeasible start for min_pass = 0.95
+    assert 0.75 < p0 < 0.9  # infeasible start for min_pass = 0.95
     tuned, info = uj.tune_plan(tank, paper, [wall], goal, 0.2, 0.95, steps=150)
     assert info["feasible"]
     # Constraints hold on the result, checked independently of the optimiser's history.

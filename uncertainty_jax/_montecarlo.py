@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
+from ._nonlinear import closed_loop_drift
 from ._obstacles import polyline_hits
 from ._plan import Plan, arc, compose, rotation, start_poses
 from ._vehicle import Vehicle
@@ -68,19 +69,6 @@ def _schedule(durations, times, dt):
     return steps, maneuver, at
 
 
-def _closed_loop(vehicle, nu_r, pose_r, state):
-    """Drift of (1)-(2) under controller (11)-(12), (36), (42), in the global frame."""
-    nu, eta = state[:3], state[3:]
-    j_r = rotation(pose_r[2])
-    e_local = j_r.T @ (eta - pose_r)
-    k = vehicle.gains
-    tau = (-k[:, :3] @ (nu - nu_r) - k[:, 3:] @ e_local
-           - vehicle.feedforward_inverse @ (vehicle.model_damping @ nu_r))
-    nu_dot = vehicle.damping @ nu + vehicle.input_matrix @ tau
-    eta_dot = rotation(eta[2]) @ nu
-    return jnp.concatenate([nu_dot, eta_dot])
-
-
 @functools.partial(jax.jit, static_argnames=("num", "slots"))
 def _simulate_chunk(vehicle, velocities, pose0, starts, steps, maneuver, step_start, slot,
                     key, initial, num, slots):
@@ -100,9 +88,9 @@ def _simulate_chunk(vehicle, velocities, pose0, starts, steps, maneuver, step_st
             dw = jnp.sqrt(h) * (root @ jax.random.normal(k, (3,), steps.dtype))
             noise = jnp.concatenate([dw, jnp.zeros(3, steps.dtype)])
             # Stochastic Heun (predictor-corrector) for additive noise.
-            f0 = _closed_loop(vehicle, nu_r0, pose_r0, x)
+            f0 = closed_loop_drift(vehicle, nu_r0, pose_r0, x)
             pred = x + h * f0 + noise
-            f1 = _closed_loop(vehicle, nu_r1, pose_r1, pred)
+            f1 = closed_loop_drift(vehicle, nu_r1, pose_r1, pred)
             x = x + 0.5 * h * (f0 + f1) + noise
             # Only the states at output times are kept (slot == slots is dropped), so
             # memory is samples × outputs, not samples × steps.

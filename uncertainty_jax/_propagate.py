@@ -11,12 +11,16 @@ import numpy as np
 
 from . import _checks
 from ._dynamics import error_dynamics
+from ._extended import check_linearization, moments_at
 from ._linalg import congruence, mv, pack_sym, unpack_sym
 from ._plan import Plan, arc, compose, start_poses
 from ._transition import DEFAULT_SQUARINGS, squarings_for, transition
 from ._vehicle import Vehicle
 
 _MOMENT_FIELDS = ["mean", "cov", "reference", "valid"]
+#: Longest step (seconds) of the extended propagation's default internal grid; its error
+#: is second order in the step (about 10⁻⁴ of the cross-track std at 0.1 s, plan (48)).
+MEAN_STEP = 0.1
 
 
 @functools.partial(jax.tree_util.register_dataclass, data_fields=_MOMENT_FIELDS,
@@ -264,7 +268,8 @@ def _host_squarings(vehicle, velocities, durations, times):
 
 
 def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_cov=None,
-              *, squarings: int | None = None) -> Moments:
+              *, squarings: int | None = None, linearization: str = "reference",
+              num_steps: int | None = None) -> Moments:
     """Mean and covariance of the tracking error at ``times``, in closed form.
 
     Per maneuver the reference-local error obeys ``ė₀ = A₀e₀ + d + w`` (40) with constant
@@ -293,6 +298,13 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
     - ``squarings``: static number of doublings for every operator. By default it is
       chosen from the data when the values are concrete, and is 24 under a
       transformation (jit/grad of a caller), which covers ``‖A₀‖₁·τ <= 2·10⁶``.
+    - ``linearization``: ``"reference"`` (default), the paper's closed form above,
+      linearised about ``e₀ = 0``; or ``"mean"``, linearised about the nonlinear mean
+      path (``ṁ = F(m)``, ``Σ̇ = A(m)Σ + ΣA(m)ᵀ + W``, see ``_extended``), which follows
+      the real vehicle in turns and is what :func:`pass_probability` uses by default.
+    - ``num_steps``: for ``"mean"``, the internal grid ``linspace(0, T, num_steps)`` the
+      mean path is stepped on (static). By default steps of at most 0.1 s when the
+      durations are concrete, else 301.
 
     **Returns:** :class:`Moments`.
 
@@ -350,6 +362,23 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
                 f"times must lie in [0, plan duration]; got times in [{t.min():.6g}, "
                 f"{t.max():.6g}] for plan durations in [{total.min():.6g}, {total.max():.6g}]"
             )
+    check_linearization(linearization)
+    if linearization == "mean":
+        num_steps = _steps_for(plan, num_steps)
+        if squarings is None:
+            leaves = (vehicle.damping, vehicle.input_matrix, vehicle.gains,
+                      plan.velocities, plan.durations)
+            squarings = DEFAULT_SQUARINGS
+            if _checks.is_concrete(*leaves):
+                step = np.asarray(plan.total_duration, np.float64)[..., None] / (num_steps - 1)
+                squarings = _host_squarings(vehicle, plan.velocities, plan.durations,
+                                            np.broadcast_to(step, step.shape[:-1] + (2,)))[1]
+        elif not (isinstance(squarings, int) and squarings >= 0):
+            raise ValueError(f"squarings must be a non-negative int or None, got "
+                             f"{squarings!r}")
+        return _extended_batched(vehicle, plan.velocities, plan.durations, times, mean0,
+                                 cov0, squarings=int(squarings), batch=batch,
+                                 dtype=jnp.dtype(dtype), num_steps=num_steps)
     mode = _time_mode(times)
     if squarings is None:
         leaves = (vehicle.damping, vehicle.input_matrix, vehicle.gains, plan.velocities,
@@ -366,6 +395,37 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
     return _propagate_batched(vehicle, plan.velocities, plan.durations, times, mean0, cov0,
                               squarings=squarings, batch=batch, dtype=jnp.dtype(dtype),
                               mode=mode)
+
+
+def _steps_for(plan, num_steps):
+    """The static size of the extended propagation's internal grid."""
+    if num_steps is None:
+        if not _checks.is_concrete(plan.durations):
+            return 301
+        longest = float(np.max(np.asarray(plan.total_duration, np.float64), initial=0.0))
+        return max(3, int(np.ceil(longest / MEAN_STEP)) + 1)
+    if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) \
+            or num_steps < 3:
+        raise ValueError(f"num_steps must be an int >= 3 or None, got {num_steps!r}")
+    return int(num_steps)
+
+
+@functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "num_steps"))
+def _extended_batched(vehicle, velocities, durations, times, mean0, cov0, *, squarings,
+                      batch, dtype, num_steps):
+    """:func:`_extended.moments_at` over the flattened batch, as one program."""
+    vehicle, vehicle_batched, vel, dur, mean0, cov0 = _flat_inputs(
+        vehicle, velocities, durations, mean0, cov0, batch, dtype)
+    flat_times = _flat(times, times.shape[-1:], batch, dtype)
+    in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, 0)
+    mean, cov, reference, ok = jax.vmap(
+        lambda *a: moments_at(*a, num_steps, squarings), in_axes=in_axes)(
+        vehicle, vel, dur, flat_times, mean0, cov0)
+    # Invalid runs are NaN throughout, as in the closed form.
+    mean = jnp.where(ok[:, None, None], mean, jnp.nan)
+    cov = jnp.where(ok[:, None, None, None], cov, jnp.nan)
+    out = Moments(mean, cov, jnp.where(ok[:, None, None], reference, jnp.nan), ok)
+    return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), out)
 
 
 def _flat(x, tail, batch, dtype):

@@ -58,10 +58,13 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import log_ndtr, ndtri
+from jax.scipy.special import log_ndtr
 
 from . import _checks
 from ._linalg import mm, mt, mv
+from ._special import leggauss01, log1mexp, log_h, log_ndtr_diff, ndtr, ndtri_clipped
+from ._extended import check_linearization, grid_moments
+from ._nonlinear import local_velocity
 from ._obstacles import Segment, check_obstacles, edges
 from ._plan import Plan
 from ._propagate import _flat_inputs, _host_squarings, _propagate_one
@@ -73,54 +76,17 @@ _TAU_NODES = 4     # Gauss-Legendre nodes over the edge span (in probability spa
 _CHORD_NODES = 12  # Gauss-Legendre nodes per piece of a region's whitened extent
 _CLIP = 36.0       # standard deviations at which far tails are clipped
 _TWO_PI = 2.0 * math.pi
-_SQRT_2PI = math.sqrt(_TWO_PI)
-_HALF_LOG_2PI = 0.5 * math.log(_TWO_PI)
-_INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _RESOLVED = 1e-6   # below this P(outside), the per-time estimators use the exit bound
 
 
-def _leggauss01(n, dtype):
-    """Gauss-Legendre nodes and weights on [0, 1]."""
-    x, w = np.polynomial.legendre.leggauss(n)
-    return jnp.asarray(0.5 * (x + 1.0), dtype), jnp.asarray(0.5 * w, dtype)
+def _position_moments(mean, cov, reference, nu_r, jitter, about_mean=False):
+    """Mean (K, 4) and covariance (K, 4, 4) of ``(p, ṗ)`` in the global frame.
 
-
-def _ndtr(x):
-    """Φ(x) = erfc(−x/√2)/2: the same accuracy as ``jax.scipy.special.ndtr`` (relative in
-    the lower tail, absolute above), from one ``erfc`` instead of an ``erf``, an ``erfc``
-    and selects; three to four times faster on CPU, and the risk evaluates it millions
-    of times."""
-    return 0.5 * jax.lax.erfc(-x * _INV_SQRT2)
-
-
-def _log1mexp(x):
-    """log(1 − eˣ) for x < 0, accurate at both ends (Mächler 2012)."""
-    x = jnp.minimum(x, -jnp.finfo(x.dtype).tiny)
-    return jnp.where(x > -0.6931471805599453, jnp.log(-jnp.expm1(x)),
-                     jnp.log1p(-jnp.exp(jnp.minimum(x, -0.6931471805599453))))
-
-
-def _log_ndtr_diff(a, b):
-    """log(Φ(b) − Φ(a)) for a <= b, computed in the lower tail (reflected if needed)."""
-    flip = a + b > 0
-    lo, hi = jnp.where(flip, -b, a), jnp.where(flip, -a, b)
-    lhi = log_ndtr(hi)
-    return lhi + _log1mexp(log_ndtr(lo) - lhi)
-
-
-def _log_h(z):
-    """log E[(X + z)⁺] for X ~ N(0, 1), i.e. log(φ(z) + zΦ(z)); asymptotic below −8."""
-    zd = jnp.maximum(z, -8.0)
-    direct = jnp.log(jnp.exp(-0.5 * zd**2) / _SQRT_2PI + zd * _ndtr(zd))
-    za = jnp.minimum(z, -8.0)
-    iz2 = 1.0 / za**2
-    series = iz2 * (1.0 - 3.0 * iz2 * (1.0 - 5.0 * iz2 * (1.0 - 7.0 * iz2)))
-    asym = -0.5 * za**2 - _HALF_LOG_2PI + jnp.log(series)
-    return jnp.where(z > -8.0, direct, asym)
-
-
-def _position_moments(mean, cov, reference, nu_r, jitter):
-    """Mean (K, 4) and covariance (K, 4, 4) of ``(p, ṗ)`` in the global frame."""
+    The position ``p = r + J(ψ_r) e_xy`` is linear in the local error. The velocity
+    ``ṗ = J(ψ_r) R(ψ_e)(ν_r + ν_e)_xy`` is linearised: about the reference, ``e₀ = 0``
+    (the paper's model, ``ṗ ≈ J(ψ_r)[ν_r + ν_e + ψ_e (−v_r, u_r)]_xy``), or, with
+    ``about_mean``, about the mean error (the extended propagation).
+    """
     c, s = jnp.cos(reference[:, 2]), jnp.sin(reference[:, 2])
     rot = jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)  # (K, 2, 2)
     zero = jnp.zeros_like(c)
@@ -129,13 +95,20 @@ def _position_moments(mean, cov, reference, nu_r, jitter):
     # Local selectors: position = e[3:5]; velocity = ν_e[:2] + ψ_e (−v_r, u_r).
     sel_p = jnp.stack([jnp.stack([zero, zero, zero, one, zero, zero], -1),
                        jnp.stack([zero, zero, zero, zero, one, zero], -1)], -2)
-    sel_v = jnp.stack([jnp.stack([one, zero, zero, zero, zero, -v_r], -1),
-                       jnp.stack([zero, one, zero, zero, zero, u_r], -1)], -2)
+    if about_mean:
+        vel = jax.vmap(local_velocity)(nu_r, mean)
+        sel_v = jax.vmap(jax.jacfwd(local_velocity, argnums=1))(nu_r, mean)
+    else:
+        vel = nu_r[:, :2]
+        sel_v = jnp.stack([jnp.stack([one, zero, zero, zero, zero, -v_r], -1),
+                           jnp.stack([zero, one, zero, zero, zero, u_r], -1)], -2)
     # Products as fused broadcast-reduces (``_linalg``): a batched ``@`` of these tiny
     # matrices is one library call per matrix on XLA's CPU backend.
     h = jnp.concatenate([mm(rot, sel_p), mm(rot, sel_v)], axis=-2)  # (K, 4, 6)
-    m = jnp.concatenate([reference[:, :2], mv(rot, nu_r[:, :2])], -1)
-    m = m + mv(h, mean)
+    if about_mean:
+        m = jnp.concatenate([reference[:, :2] + mv(h[:, :2], mean), mv(rot, vel)], -1)
+    else:
+        m = jnp.concatenate([reference[:, :2], mv(rot, vel)], -1) + mv(h, mean)
     p = mm(mm(h, cov), mt(h))
     p = 0.5 * (p + jnp.swapaxes(p, -1, -2)) + jitter * jnp.eye(4, dtype=p.dtype)
     return m, p
@@ -165,21 +138,20 @@ def _log_crossing_rate(m, p, a, u, n, length, kappa):
     vt = jnp.maximum(c2[:, 0, 0], tiny)
     st = jnp.sqrt(vt)
     lo_z, hi_z = -m2[:, 0] / st, (length - m2[:, 0]) / st
-    log_mass = _log_ndtr_diff(lo_z, hi_z)
+    log_mass = log_ndtr_diff(lo_z, hi_z)
     # Nodes spread by probability over the part of the span the point can reach.
     flip = lo_z + hi_z > 0
     lo, hi = jnp.where(flip, -hi_z, lo_z), jnp.where(flip, -lo_z, hi_z)
     lo, hi = jnp.clip(lo, -_CLIP, _CLIP), jnp.clip(hi, -_CLIP, _CLIP)
-    x, w = _leggauss01(_TAU_NODES, m.dtype)
-    plo, phi = _ndtr(lo), _ndtr(hi)
-    zeta = ndtri(jnp.clip(plo[:, None] + (phi - plo)[:, None] * x,
-                          jnp.finfo(m.dtype).tiny, 1.0 - jnp.finfo(m.dtype).epsneg))
+    x, w = leggauss01(_TAU_NODES, m.dtype)
+    plo, phi = ndtr(lo), ndtr(hi)
+    zeta = ndtri_clipped(plo[:, None] + (phi - plo)[:, None] * x)
     zeta = jnp.where(flip[:, None], -zeta, zeta)
     # ṡ | (s = 0, τ): Gaussian, linear in ζ = (τ − m_τ)/σ_τ.
     md = m2[:, 1:] + (c2[:, 0, 1] / st)[:, None] * zeta
     vd = jnp.maximum(c2[:, 1, 1] - c2[:, 0, 1] ** 2 / vt, tiny)
     sd = jnp.sqrt(vd)[:, None]
-    log_e = jnp.log(sd) + _log_h(kappa[:, None] * md / sd)
+    log_e = jnp.log(sd) + log_h(kappa[:, None] * md / sd)
     log_avg = jax.scipy.special.logsumexp(log_e + jnp.log(w), axis=-1)
     return log_density + log_mass + log_avg
 
@@ -201,12 +173,10 @@ def _region_probability(m, p, vertices):
     e1 = jnp.roll(z1, -1, axis=-1) - z1
     e2 = jnp.roll(z2, -1, axis=-1) - z2
     # Integrate over u = Φ(z₁), split at the vertices: exact for a constant chord.
-    brk = _ndtr(jnp.sort(z1, axis=-1))
-    x, w = _leggauss01(_CHORD_NODES, m.dtype)
+    brk = ndtr(jnp.sort(z1, axis=-1))
+    x, w = leggauss01(_CHORD_NODES, m.dtype)
     width = brk[:, 1:] - brk[:, :-1]  # (K, V-1)
-    info = jnp.finfo(m.dtype)
-    t = ndtri(jnp.clip(brk[:, :-1, None] + width[..., None] * x, info.tiny,
-                       1.0 - info.epsneg))  # (K, V-1, n) nodes in z₁
+    t = ndtri_clipped(brk[:, :-1, None] + width[..., None] * x)  # (K, V-1, n) nodes in z₁
     # Edge k, CCW: inside is cross(e, z − v) >= 0, i.e. e1 (z₂ − v₂) >= e2 (z₁ − v₁).
     scale = jnp.maximum(jnp.abs(e1), jnp.abs(e2))
     steep = jnp.abs(e1) <= 1e-9 * scale  # vertical in z: bounds z₁ only (in the extent)
@@ -218,7 +188,7 @@ def _region_probability(m, p, vertices):
     is_upper = ((e1 < 0) & ~steep)[:, None, None, :]
     lower = jnp.max(jnp.where(is_lower, line, -big), axis=-1)
     upper = jnp.min(jnp.where(is_upper, line, big), axis=-1)
-    chord = jnp.maximum(_ndtr(upper) - _ndtr(lower), 0.0)
+    chord = jnp.maximum(ndtr(upper) - ndtr(lower), 0.0)
     q = jnp.minimum(jnp.sum(width * jnp.sum(w * chord, axis=-1), axis=-1), 1.0)
     # log P(outside). Where the quadrature resolves it, log(1 − q); deep inside, the
     # exit bound (tight there), so that the gradient still points out of the region.
@@ -302,10 +272,11 @@ def _edge_rates(m, p, a, u, n, length, kappa):
         m, p, a, u, n, length, kappa)
 
 
-def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure):
+def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure,
+              about_mean=False):
     dtype = mean.dtype
     jitter = jnp.finfo(dtype).eps ** 1.5
-    m, p = _position_moments(mean, cov, reference, nu_r, jitter)
+    m, p = _position_moments(mean, cov, reference, nu_r, jitter, about_mean)
     m_pos, p_pos = m[:, :2], p[:, :2, :2]
     per_time = estimator in ("marginal", "union")
     log_rates, region, capping, start = [], [], [], []
@@ -357,7 +328,7 @@ def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_fai
             fail = jnp.minimum(jnp.sum(q_t), 1.0)
             return _safe_log(fail) if log_failure else 1.0 - fail
         log_marginal = jnp.min(log_out)
-        return _log1mexp(log_marginal) if log_failure else jnp.exp(log_marginal)
+        return log1mexp(log_marginal) if log_failure else jnp.exp(log_marginal)
     # The worst instant bounds P_pass from above: P(outside all) <= P(outside each).
     log_cap = jnp.minimum(jnp.min(jnp.stack(capping)), 0.0)
     log_w = jnp.log(weights)
@@ -381,7 +352,7 @@ def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_fai
     # log(1 − P): from log P where it is not tiny, else from ν and q₀ directly.
     tiny = log_pass > -1e-8
     direct = jnp.logaddexp(jax.scipy.special.logsumexp(log_nu), _safe_log(q0))
-    return jnp.where(tiny, direct, _log1mexp(jnp.minimum(log_pass, -1e-8)))
+    return jnp.where(tiny, direct, log1mexp(jnp.minimum(log_pass, -1e-8)))
 
 
 def _combine_regions(region):
@@ -424,34 +395,41 @@ _BLOCK = 64  # plans per block of the forward pass (see _pass_rows)
 
 
 def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings, num_times,
-              estimator, log_failure):
+              estimator, log_failure, linearization):
     """One plan: the moments on the risk grid, then :func:`_risk_one`."""
     times, nu_r, weights = _grid_inputs(velocities, durations, num_times)
-    moments = _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings,
-                             "uniform")
-    risk = _risk_one(moments.mean, moments.cov, moments.reference, nu_r, weights, obstacles,
-                     estimator, log_failure)
-    return jnp.where(moments.valid, risk, jnp.nan)
+    about_mean = linearization == "mean"
+    if about_mean:
+        mean, cov, reference, _, valid = grid_moments(vehicle, velocities, durations,
+                                                      num_times, mean0, cov0, squarings[1])
+    else:
+        moments = _propagate_one(vehicle, velocities, durations, times, mean0, cov0,
+                                 squarings, "uniform")
+        mean, cov, reference, valid = moments.mean, moments.cov, moments.reference, \
+            moments.valid
+    risk = _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure,
+                     about_mean=about_mean)
+    return jnp.where(valid, risk, jnp.nan)
 
 
 def _pass_vmapped(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_batched,
-                  squarings, num_times, estimator, log_failure):
+                  squarings, num_times, estimator, log_failure, linearization):
     in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, None)
-    return jax.vmap(lambda *a: _pass_one(*a, squarings, num_times, estimator, log_failure),
+    return jax.vmap(lambda *a: _pass_one(*a, squarings, num_times, estimator, log_failure,
+                                         linearization),
                     in_axes=in_axes)(vehicle, velocities, durations, mean0, cov0, obstacles)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7, 8, 9, 10))
+@functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7, 8, 9, 10, 11))
 def _pass_rows(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_batched,
-               squarings, num_times, estimator, log_failure):
+               squarings, num_times, estimator, log_failure, linearization):
     """:func:`_pass_one` over the leading (plan) axis of the flattened batch.
 
     The forward pass runs in blocks of ``_BLOCK`` plans (``lax.map``): the moments on the
     grid, (block, times, 6, 6), and the per-time crossing intermediates, (block, edges,
-    times, nodes), then stay in cache instead of passing through memory between fusions
-    (``benchmarks/README.md``). Derivatives go through the plain ``vmap`` (the JVP rule
-    below), because reverse mode through the blocked loop stacks its residuals and
-    measured 1.75× slower.
+    times, nodes), then stay in cache instead of passing through memory between fusions.
+    Derivatives go through the plain ``vmap`` (the JVP rule below): reverse mode through
+    the blocked loop would stack its residuals per block.
     """
     block = max(1, min(velocities.shape[0], _BLOCK))
     rows = (velocities, durations, mean0, cov0) + ((vehicle,) if vehicle_batched else ())
@@ -459,40 +437,46 @@ def _pass_rows(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_b
     def one(xs):
         veh = xs[4] if vehicle_batched else vehicle
         return _pass_one(veh, *xs[:4], obstacles, squarings, num_times, estimator,
-                         log_failure)
+                         log_failure, linearization)
 
     return jax.lax.map(one, rows, batch_size=block)
 
 
 @_pass_rows.defjvp
-def _pass_rows_jvp(vehicle_batched, squarings, num_times, estimator, log_failure, primals,
-                   tangents):
+def _pass_rows_jvp(vehicle_batched, squarings, num_times, estimator, log_failure,
+                   linearization, primals, tangents):
     return jax.jvp(lambda *args: _pass_vmapped(*args, vehicle_batched, squarings, num_times,
-                                               estimator, log_failure), primals, tangents)
+                                               estimator, log_failure, linearization),
+                   primals, tangents)
 
 
 @functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "num_times",
-                                             "estimator", "log_failure"))
+                                             "estimator", "log_failure", "linearization"))
 def _pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squarings,
-                  batch, dtype, num_times, estimator, log_failure):
+                  batch, dtype, num_times, estimator, log_failure, linearization="mean"):
     vehicle, vehicle_batched, *rows = _flat_inputs(vehicle, velocities, durations, mean0,
                                                    cov0, batch, dtype)
     risk = _pass_rows(vehicle, *rows, obstacles, vehicle_batched, squarings, num_times,
-                      estimator, log_failure)
+                      estimator, log_failure, linearization)
     return risk.reshape(batch)
 
 
 def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
                      num_times: int = 301, initial_mean=None, initial_cov=None,
                      log_failure: bool = False, chunk_size: int = 4096,
-                     progress: bool | None = None):
+                     progress: bool | None = None, linearization: str = "mean"):
     """Probability that the vehicle's path touches no obstacle over the whole plan.
 
-    The moments of :func:`propagate` on an even grid of ``num_times`` instants over each
-    plan's duration give the Gaussian position process; the estimators are described in
+    The moments on an even grid of ``num_times`` instants over each plan's duration give
+    the Gaussian position process; the estimators are described in
     :mod:`uncertainty_jax._risk` (and in the README): ``"rice"`` (default, continuous-time
-    crossings), ``"marginal"`` (worst instant) and ``"union"`` (union bound over the
-    grid).
+    crossings), ``"poisson"``, ``"marginal"`` (worst instant) and ``"union"`` (union bound
+    over the grid).
+
+    The moments are those of :func:`propagate` with the same ``linearization``:
+    ``"mean"`` (default) linearises the nonlinear closed loop about its mean path
+    (:mod:`uncertainty_jax._extended`), which follows the real vehicle in turns;
+    ``"reference"`` is the paper's closed form about the reference (Table I).
 
     **Arguments:**
 
@@ -509,8 +493,10 @@ def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str 
       ``chunk_size · num_times`` kB). Under ``jit`` the whole batch is one program.
     - ``progress``: show a tqdm bar over the chunks; by default only when there are 8 or
       more of them.
+    - ``linearization``: ``"mean"`` or ``"reference"``, as above.
 
-    **Returns:** ``P_pass`` of shape ``P`` (NaN where the moments are invalid). A start
+    **Returns:** ``P_pass`` of shape ``P`` (NaN where the moments are invalid, including
+    a mean heading error past ±π/2 under ``"mean"``). A start
     inside a polygon gives 0. Differentiable with respect to the plan (velocities and
     durations), the vehicle and the obstacles; jittable and vmappable.
     """
@@ -521,6 +507,7 @@ def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str 
     obstacles = check_obstacles(obstacles)
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    check_linearization(linearization)
     if isinstance(num_times, bool) or not isinstance(num_times, (int, np.integer)) \
             or num_times < 3:
         raise ValueError(f"num_times must be an int >= 3, got {num_times!r}")
@@ -554,7 +541,8 @@ def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str 
         squarings = (DEFAULT_SQUARINGS, DEFAULT_SQUARINGS)
     obstacles = [jax.tree.map(lambda x: jnp.asarray(x, dtype), ob) for ob in obstacles]
     kwargs = dict(squarings=squarings, dtype=jnp.dtype(dtype), num_times=int(num_times),
-                  estimator=estimator, log_failure=bool(log_failure))
+                  estimator=estimator, log_failure=bool(log_failure),
+                  linearization=linearization)
     size = int(np.prod(batch, dtype=np.int64))
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) \
             or chunk_size < 1:
@@ -598,17 +586,22 @@ def _pass_chunked(vehicle, plan, mean0, cov0, obstacles, batch, chunk, progress,
     return jnp.asarray(out.reshape(batch))
 
 
-def pass_probability_from_moments(moments, plan: Plan, obstacles, *, estimator="rice"):
+def pass_probability_from_moments(moments, plan: Plan, obstacles, *, estimator="rice",
+                                  linearization="mean"):
     """The estimators of :func:`pass_probability` applied to given moments, e.g. the
     sample moments of a Monte Carlo run ("P_pass from statistics" in Table I).
 
     ``moments``: a :class:`Moments`-like object for one plan with ``mean`` (K, 6),
     ``cov`` (K, 6, 6) and ``reference`` (K, 3) on the even grid
-    ``linspace(0, plan duration, K)``, K >= 3.
+    ``linspace(0, plan duration, K)``, K >= 3. ``linearization`` says about which point
+    the velocity over ground ``J(ψ)ν`` is linearised: the mean error (``"mean"``, right
+    for sample moments and for the extended propagation) or the reference
+    (``"reference"``, the paper's model).
     """
     obstacles = check_obstacles(obstacles)
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    check_linearization(linearization)
     mean = jnp.asarray(moments.mean)
     k = mean.shape[-2]
     if mean.ndim != 2 or k < 3 or plan.batch_shape != ():
@@ -619,7 +612,9 @@ def pass_probability_from_moments(moments, plan: Plan, obstacles, *, estimator="
     obstacles = [jax.tree.map(lambda x: jnp.asarray(x, dtype), ob) for ob in obstacles]
     return _risk_one_jit(mean, jnp.asarray(moments.cov, dtype),
                          jnp.asarray(moments.reference, dtype), nu_r, weights, obstacles,
-                         estimator=estimator, log_failure=False)
+                         estimator=estimator, log_failure=False,
+                         about_mean=linearization == "mean")
 
 
-_risk_one_jit = jax.jit(_risk_one, static_argnames=("estimator", "log_failure"))
+_risk_one_jit = jax.jit(_risk_one, static_argnames=("estimator", "log_failure",
+                                                    "about_mean"))

@@ -71,7 +71,7 @@ def norm1(a):
     return jnp.max(jnp.sum(jnp.abs(a), axis=-2), axis=-1)
 
 
-def transition(a, d, w, tau, squarings: int):
+def transition(a, d, w, tau, squarings: int, *, integral: bool = False):
     """``(Φ, g, Q)`` of one maneuver held for ``tau`` seconds; see the module docstring.
 
     Equivalent to ``scipy.linalg.expm`` of the augmented matrices ``[[A₀, d], [0, 0]]τ``
@@ -85,6 +85,9 @@ def transition(a, d, w, tau, squarings: int):
     - ``w``: noise intensity ``W``, shape (..., n, n), symmetric PSD.
     - ``tau``: durations >= 0, shape (...).
     - ``squarings``: static number of doublings ``s``.
+    - ``integral``: return the matrix ``G = ∫₀^τ e^{A₀s} ds`` (..., n, n) in place of
+      ``g = G d`` (``d`` is then unused). The extended propagation needs ``G`` to apply
+      the integral to a forcing that changes along the path.
 
     **Returns:** ``(Φ, g, Q, ok)``; shapes (..., n, n), (..., n), (..., n, n), (...).
     ``ok`` is False where ``‖A₀‖₁ τ`` exceeds what ``squarings`` covers.
@@ -113,8 +116,9 @@ def transition(a, d, w, tau, squarings: int):
     r = jax.lax.fori_loop(0, m_q - 1, horner_q, w)
     p = jax.lax.fori_loop(0, m_p - 1, horner_p, jnp.broadcast_to(eye, a.shape))
     psi = mm(ah, p)
-    g = h[..., 0] * mv(p, d)
+    g = h * p if integral else h[..., 0] * mv(p, d)
     q = h * r
+    apply = mm if integral else mv
 
     def double(_, state):
         psi, g, q = state
@@ -122,7 +126,7 @@ def transition(a, d, w, tau, squarings: int):
         # Q is symmetrised once, after the loop: the skew part that rounding adds per
         # doubling stays at the level of ε‖Q‖, and the separate transpose-and-add fusion
         # per doubling cost about a tenth of the final-time time (measured side by side).
-        return 2.0 * psi + mm(psi, psi), g + mv(phi, g), q + mm(mm(phi, q), mt(phi))
+        return 2.0 * psi + mm(psi, psi), g + apply(phi, g), q + mm(mm(phi, q), mt(phi))
 
     # Rematerialised under reverse-mode AD: the backward pass keeps only (Ψ, g, Q) per
     # doubling and recomputes the products, which measures faster than storing them.

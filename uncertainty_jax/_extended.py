@@ -1,0 +1,261 @@
+"""Moments linearised about the nonlinear mean path (an extended, EKF-style propagation).
+
+The paper linearises the error dynamics about the reference, ``e₀ = 0``. In a turn the
+mean error is not small (the towing tank's mean heading error reaches 0.23 rad in plan
+(48)), and that linearisation then misplaces the mean path and the covariance. Here
+instead, per maneuver, with ``F`` the exact local drift (:func:`._nonlinear.local_drift`)
+and ``A(e) = ∂F/∂e`` by ``jax.jacfwd``:
+
+    ṁ = F(m),        Σ̇ = A(m) Σ + Σ A(m)ᵀ + W,            cf. (32), (40)
+
+the mean follows the noise-free nonlinear closed loop and the covariance is propagated
+with the Jacobian along it. The transition rule (44)-(45) between maneuvers is exact for
+the nonlinear loop too. At ``m ≡ 0`` (a straight plan without model error) this is the
+paper's propagation exactly.
+
+**Discretisation**, on a grid of steps of length ``h``, each step within one maneuver
+(of constant ``A₀``, ``d``), exact for the linear part and stiffly stable:
+
+- mean, exponential Heun: with ``N(e) = F(e) − A₀e − d``, ``Φ = e^{A₀h}`` and
+  ``G = ∫₀^h e^{A₀s} ds``, ``m* = Φm + G(d + N(m))`` and
+  ``m⁺ = Φm + G(d + ½(N(m) + N(m*)))``;
+- covariance, Strang splitting of ``A(m) = A₀ + ΔA``: a half step of the exact
+  reference-linear flow ``(Φ_{h/2}, Q_{h/2})`` (the operators of ``_transition``), then
+  ``Σ ← B Σ Bᵀ`` with ``B = e^{hΔA(m_mid)}`` (a third-order series; ``‖hΔA‖`` is small),
+  then the other half step.
+
+Both are second-order in ``h``. The grid of the risk (301 times) is fine enough: against
+``solve_ivp`` on the ODEs above the cross-track std agrees to about 10⁻⁴ relative.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ._dynamics import error_dynamics
+from ._linalg import congruence, mm, mv, pack_sym, unpack_sym
+from ._nonlinear import local_drift, local_jacobian
+from ._plan import arc, compose, start_poses
+from ._transition import transition
+
+#: Beyond this mean heading error the small-angle picture of a vehicle following its
+#: reference no longer holds (it is facing sideways); the moments are flagged invalid.
+MAX_HEADING_ERROR = 0.5 * jnp.pi
+
+#: The linearisations that :func:`propagate` and :func:`pass_probability` accept.
+LINEARIZATIONS = ("mean", "reference")
+
+
+def check_linearization(linearization) -> str:
+    """Raise ``ValueError`` naming the valid choices unless ``linearization`` is one."""
+    if not isinstance(linearization, str) or linearization not in LINEARIZATIONS:
+        raise ValueError(f"linearization must be one of {LINEARIZATIONS}, got "
+                         f"{linearization!r}")
+    return linearization
+
+
+# Kinds of grid interval, by whether its ends are output times or maneuver boundaries.
+_SPACING, _FIRST, _LAST, _WHOLE = 0, 1, 2, 3
+
+
+class GridSchedule(NamedTuple):
+    """The steps of one plan's grid ``linspace(0, T, K)`` merged with its maneuver ends
+    (E = K − 1 + M events), and the per-maneuver operators they use."""
+
+    idx: jax.Array         # (E,) maneuver of each step
+    op_index: jax.Array    # (E,) row of the operator tables
+    h: jax.Array           # (E,) step length
+    jump: jax.Array        # (E,) bool: a transition (44)-(45) follows the step
+    is_output: jax.Array   # (E,) bool: the step ends at a grid time
+    place: jax.Array       # (K − 1,) the event that ends at each grid time after 0
+    boundary: jax.Array    # (M,) the event that ends at each maneuver's end
+    out_idx: jax.Array     # (K,) maneuver of each grid time (left limits)
+    grid: jax.Array        # (K,) the grid times
+    phi_half: jax.Array    # (4M, 6, 6) e^{A₀h/2} per (kind, maneuver)
+    q_half: jax.Array      # (4M, 6, 6) the noise integral over h/2
+    phi: jax.Array         # (4M, 6, 6) e^{A₀h}
+    g: jax.Array           # (4M, 6, 6) ∫₀^h e^{A₀s} ds
+    jumps: jax.Array       # (M, 6) the jump −Δν_r after each maneuver (zero after the last)
+    ok: jax.Array          # () the operators are within their doublings
+
+
+def grid_schedule(a0, w, velocities, durations, num_times, squarings):
+    """The events and operators of :class:`GridSchedule` for one plan."""
+    dtype = a0.dtype
+    num = durations.shape[0]
+    ends = jnp.cumsum(durations)
+    total = ends[-1]
+    grid = jnp.linspace(0.0, 1.0, num_times, dtype=dtype) * total
+    spacing = total / (num_times - 1)
+
+    # Events: every output time after 0 and every maneuver end, in time order; on ties
+    # the output comes first (left limit), then the transition jump.
+    t_event = jnp.concatenate([grid[1:], ends])
+    is_grid = jnp.concatenate([jnp.ones((num_times - 1,), bool), jnp.zeros((num,), bool)])
+    order = jnp.argsort(t_event, stable=True)
+    t_sorted, grid_sorted = t_event[order], is_grid[order]
+    # Sorted, so no step is negative; no clipping either, whose derivative at a tie (a
+    # grid time on a maneuver end) would be halved.
+    h = t_sorted - jnp.concatenate([jnp.zeros((1,), dtype), t_sorted[:-1]])
+    right_b = ~grid_sorted
+    left_b = jnp.concatenate([jnp.zeros((1,), bool), right_b[:-1]])
+    grid_idx = jnp.clip(jnp.searchsorted(ends, t_sorted, side="left", method="compare_all"),
+                        0, num - 1)
+    idx = jnp.where(grid_sorted, grid_idx, order - (num_times - 1))
+    kind = jnp.where(left_b, jnp.where(right_b, _WHOLE, _FIRST),
+                     jnp.where(right_b, _LAST, _SPACING))
+    # Step lengths per (kind, maneuver): the spacing, and the partial steps next to the
+    # boundaries (each at most once per maneuver).
+    lengths = jnp.zeros((4, num), dtype).at[_SPACING].set(spacing)
+    lengths = lengths.at[jnp.where(kind > 0, kind, 4), idx].set(h, mode="drop")
+    lengths = lengths.reshape(-1)
+    phi_h, g_h, q_h, ok_ops = transition(jnp.tile(a0, (4, 1, 1)), None, w, 0.5 * lengths,
+                                         squarings, integral=True)
+    jumps = jnp.concatenate([velocities[1:] - velocities[:-1], jnp.zeros((1, 3), dtype)])
+    jumps = jnp.concatenate([jumps, jnp.zeros_like(jumps)], axis=-1)
+    inverse = jnp.argsort(order)
+    place, boundary = inverse[: num_times - 1], inverse[num_times - 1:]
+    out_idx = jnp.concatenate([jnp.zeros((1,), idx.dtype), idx[place]])
+    return GridSchedule(idx, kind * num + idx, h, right_b & (idx < num - 1), grid_sorted,
+                        place, boundary, out_idx, grid, phi_h, q_h, mm(phi_h, phi_h),
+                        g_h + mm(phi_h, g_h), jumps, jnp.all(ok_ops))
+
+
+def mean_step(vehicle, a0, d, velocities, sched, m, j, f, h, *, nonlinear=True):
+    """One step of the mean and the step's linearised flow; see the module docstring.
+
+    Returns ``(m⁺, Φ_k, Q_k)``: the new mean (before any jump), and the transition and
+    noise integral of the linearised error ``δe⁺ = Φ_k δe + w_k``, so that any Gaussian
+    population of errors maps as ``μ⁺ = m⁺ + Φ_k(μ − m)``, ``Σ⁺ = Φ_k Σ Φ_kᵀ + Q_k``.
+    With ``nonlinear=False`` it is the paper's linear step about the reference.
+    """
+    a, dj = a0[j], d[j]
+    ph, qh, p, gg = sched.phi_half[f], sched.q_half[f], sched.phi[f], sched.g[f]
+    lin = mv(p, m)
+    if not nonlinear:
+        return lin + mv(gg, dj), p, sched.q_half[f] + congruence(ph, qh)
+    nu = velocities[j]
+
+    def n(e):
+        return local_drift(vehicle, nu, e) - mv(a, e) - dj
+
+    n0 = n(m)
+    pred = lin + mv(gg, dj + n0)
+    new = lin + mv(gg, dj + 0.5 * (n0 + n(pred)))
+    x = h * (local_jacobian(vehicle, nu, 0.5 * (m + new)) - a)
+    b = jnp.eye(6, dtype=m.dtype) + x + 0.5 * mm(x, x + mm(x, x) / 3.0)
+    bh = mm(b, ph)
+    return new, mm(ph, bh), congruence(ph, congruence(b, qh)) + qh
+
+
+def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings):
+    """The scan over a plan's grid events: the mean and covariance after every event
+    (after its jump, if any), (E, 6) and (E, 21) packed; with the schedule."""
+    a0, d, w = error_dynamics(vehicle, velocities)
+    sched = grid_schedule(a0, w, velocities, durations, num_times, squarings)
+    ok = input_ok(velocities, durations) & sched.ok
+    mean0 = jnp.where(ok, mean0, jnp.nan)
+    cov0 = jnp.where(ok, cov0, jnp.nan)
+
+    def step(carry, x):
+        m, cov = carry
+        j, f, h, jump = x
+        new, phi, q = mean_step(vehicle, a0, d, velocities, sched, m, j, f, h)
+        cov = congruence(phi, cov) + q
+        new = new - jnp.where(jump, sched.jumps[j], 0.0)
+        return (new, cov), (new, pack_sym(cov))
+
+    xs = (sched.idx, sched.op_index, sched.h, sched.jump)
+    _, (means, covs) = jax.lax.scan(step, (mean0, cov0), xs)
+    return sched, (a0, d, w), ok, mean0, cov0, means, covs
+
+
+def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarings):
+    """One plan: moments on ``linspace(0, T, num_times)``, linearised about the mean.
+
+    **Arguments:** ``vehicle`` (unbatched), ``velocities`` (M, 3), ``durations`` (M,),
+    ``num_times`` K (static), ``mean0`` (6,), ``cov0`` (6, 6), ``squarings`` (static,
+    doublings for the half-spacing operators).
+
+    **Returns:** ``(mean (K, 6), cov (K, 6, 6), reference (K, 3), idx (K,), ok ())``;
+    ``idx`` is the maneuver of each time (left limits on boundaries, as in
+    :func:`propagate`).
+    """
+    sched, _, ok, mean0, cov0, means, covs = _run(vehicle, velocities, durations, num_times,
+                                                  mean0, cov0, squarings)
+    mean = jnp.concatenate([mean0[None], means[sched.place]])
+    cov = jnp.concatenate([cov0[None], unpack_sym(covs[sched.place], 6)])
+    reference = grid_reference(velocities, durations, sched)
+    return mean, cov, reference, sched.out_idx, ok & moments_ok(mean, cov)
+
+
+def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, squarings):
+    """One plan: moments linearised about the mean at any ``times`` (K,), any order.
+
+    The mean path and covariance are stepped on the internal grid
+    ``linspace(0, T, num_steps)`` (with the maneuver ends), and each requested time is
+    reached by one more, partial step from the last grid time or maneuver start before
+    it, in its own maneuver (left limits on boundaries, as in :func:`propagate`).
+
+    **Returns:** ``(mean (K, 6), cov (K, 6, 6), reference (K, 3), ok ())``.
+    """
+    sched, (a0, d, w), ok, mean0, cov0, means, covs = _run(
+        vehicle, velocities, durations, num_steps, mean0, cov0, squarings)
+    dtype = a0.dtype
+    num = durations.shape[0]
+    ends = jnp.cumsum(durations)
+    starts = ends - durations
+    idx = jnp.clip(jnp.searchsorted(ends, times, side="left", method="compare_all"), 0,
+                   num - 1)
+    spacing = ends[-1] / (num_steps - 1)
+    # The last grid time at or before t; a grid time on the maneuver's start belongs to
+    # the maneuver before (left limit), so the start itself (after its jump) is used.
+    k = jnp.clip(jnp.floor(times / spacing), 0, num_steps - 1).astype(jnp.int32)
+    k = jnp.where(sched.grid[k] > times, k - 1, k)
+    from_grid = sched.grid[k] > starts[idx]
+    # States after each event; event e ends grid time place[k − 1], or boundary idx − 1.
+    event = jnp.where(from_grid, sched.place[jnp.maximum(k - 1, 0)],
+                      sched.boundary[jnp.maximum(idx - 1, 0)])
+    at_origin = jnp.where(from_grid, k == 0, idx == 0)
+    base_t = jnp.where(from_grid, sched.grid[k], starts[idx])
+    m = jnp.where(at_origin[:, None], mean0, means[event])
+    cov = jnp.where(at_origin[:, None, None], cov0, unpack_sym(covs[event], 6))
+    h = times - base_t  # >= 0 by the choice of base; unclipped, for exact derivatives
+    phi_h, g_h, q_h, ok_ops = transition(a0[idx], None, w, 0.5 * h, squarings,
+                                         integral=True)
+    tables = sched._replace(phi_half=phi_h, q_half=q_h, phi=mm(phi_h, phi_h),
+                            g=g_h + mm(phi_h, g_h))
+    rows = jnp.arange(times.shape[0])
+    new, phi, q = jax.vmap(lambda m_, j, f, h_: mean_step(
+        vehicle, a0, d, velocities, tables, m_, j, f, h_))(m, idx, rows, h)
+    cov = congruence(phi, cov) + q
+    ok = ok & jnp.all(ok_ops)
+    tau = jnp.clip(times - starts[idx], 0.0, durations[idx])
+    reference = compose(start_poses(velocities, durations)[idx], arc(velocities[idx], tau))
+    return new.astype(dtype), cov, reference, ok & moments_ok(new, cov)
+
+
+def input_ok(velocities, durations):
+    """Run-time validity of a plan's values (concrete values are checked eagerly)."""
+    return (jnp.all(jnp.isfinite(velocities)) & jnp.all(jnp.isfinite(durations))
+            & jnp.all(durations >= 0))
+
+
+def moments_ok(mean, cov):
+    """Finite moments, and a mean heading error within ±π/2 (see MAX_HEADING_ERROR)."""
+    heading_ok = jnp.all(jnp.abs(mean[..., 5]) < MAX_HEADING_ERROR)
+    finite = jnp.all(jnp.isfinite(mean)) & jnp.all(jnp.isfinite(
+        jnp.diagonal(cov, axis1=-2, axis2=-1)))
+    return heading_ok & finite
+
+
+def grid_reference(velocities, durations, sched):
+    """The exact reference pose at the grid times, (K, 3)."""
+    ends = jnp.cumsum(durations)
+    starts = ends - durations
+    idx, t = sched.out_idx, sched.grid
+    tau = jnp.clip(t - starts[idx], 0.0, durations[idx])
+    return compose(start_poses(velocities, durations)[idx], arc(velocities[idx], tau))

@@ -1,0 +1,66 @@
+"""The nonlinear closed loop, and its drift in reference-local coordinates.
+
+This is the model the Monte Carlo integrates (:func:`closed_loop_drift`, global frame)
+and the one the extended propagation linearises (:func:`local_drift`, by ``jax.jacfwd``),
+so that both follow one definition of the plant and the controller.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ._plan import rotation
+
+
+def closed_loop_drift(vehicle, nu_r, pose_r, state):
+    """Drift of (1)-(2) under controller (11)-(12), (36), (42), in the global frame.
+
+    ``state = [ν, η]`` (6,); ``nu_r`` (3,) and ``pose_r`` (3,) are the reference velocity
+    and pose at that instant. The plant is ``ν̇ = aν + bτ``, ``η̇ = J(ψ)ν`` with the true
+    rotation, and ``τ = −K_ν(ν − ν_r) − K_η0 J(ψ_r)ᵀ(η − η_r) − b̂_inv â ν_r``.
+    """
+    nu, eta = state[:3], state[3:]
+    j_r = rotation(pose_r[2])
+    e_local = j_r.T @ (eta - pose_r)
+    k = vehicle.gains
+    tau = (-k[:, :3] @ (nu - nu_r) - k[:, 3:] @ e_local
+           - vehicle.feedforward_inverse @ (vehicle.model_damping @ nu_r))
+    nu_dot = vehicle.damping @ nu + vehicle.input_matrix @ tau
+    eta_dot = rotation(eta[2]) @ nu
+    return jnp.concatenate([nu_dot, eta_dot])
+
+
+def local_drift(vehicle, nu_r, e):
+    """``F`` of ``ė₀ = F(e₀) + w``: the exact (nonlinear) reference-local error dynamics of
+    one maneuver, from :func:`closed_loop_drift`.
+
+    The local error ``e₀ = [ν − ν_r, J(ψ_r)ᵀ(η − η_r)]`` obeys, with ``dJ(ψ_r)ᵀ/dt =
+    −r_r E J(ψ_r)ᵀ`` (``E`` the generator of planar rotations),
+
+        ν̇_e = f_ν,       ε̇ = J(ψ_r)ᵀ(f_η − η̇_r) − r_r E ε,
+
+    and the frame is invariant, so ``F`` is evaluated with the reference at the origin
+    (``η_r = 0``). ``F`` does not depend on time within a maneuver. Its Jacobian at
+    ``e₀ = 0`` is the paper's ``A₀`` (27) and ``F(0) = d`` (39), (43).
+
+    **Arguments:** ``vehicle`` (unbatched), ``nu_r`` (3,), ``e`` (6,). **Returns:** (6,).
+    """
+    zero = jnp.zeros_like(nu_r)
+    f = closed_loop_drift(vehicle, nu_r, zero, jnp.concatenate([nu_r + e[:3], e[3:]]))
+    eps = e[3:]
+    rotating = nu_r[2] * jnp.stack([-eps[1], eps[0], jnp.zeros_like(eps[0])])
+    return jnp.concatenate([f[:3], f[3:] - nu_r - rotating])
+
+
+def local_jacobian(vehicle, nu_r, e):
+    """``∂F/∂e₀`` at ``e`` (6, 6), by forward-mode autodiff of :func:`local_drift`."""
+    return jax.jacfwd(local_drift, argnums=2)(vehicle, nu_r, e)
+
+
+def local_velocity(nu_r, e):
+    """The vehicle's velocity over ground in the reference frame, ``R(ψ_e)(ν_r + ν_e)``
+    restricted to x, y (2,); the global velocity is ``J(ψ_r)`` times it."""
+    c, s = jnp.cos(e[5]), jnp.sin(e[5])
+    u, v = nu_r[0] + e[0], nu_r[1] + e[1]
+    return jnp.stack([c * u - s * v, s * u + c * v])
