@@ -203,3 +203,63 @@ def linear_pass_mc(vehicle, velocities, durations, obstacles, num_samples, dt, s
         passed += int(np.sum(~hit))
     frac = passed / num_samples
     return frac, np.sqrt(max(frac * (1 - frac), 1.0 / num_samples) / num_samples)
+
+
+def local_drift_np(vehicle, vel, e):
+    """The nonlinear reference-local error dynamics, written out by hand from (1)-(2),
+    (11)-(12): ν̇_e = aν + bτ, ε̇_xy = R(ψ_e)(ν_r + ν_e)_xy − ν_r,xy − r_r E ε, ψ̇_e = r_e."""
+    a = np.asarray(vehicle.damping)
+    b = np.asarray(vehicle.input_matrix)
+    k = np.asarray(vehicle.gains)
+    b_inv = np.asarray(vehicle.feedforward_inverse)
+    a_hat = np.asarray(vehicle.model_damping)
+    vel = np.asarray(vel, float)
+    nu = vel + e[:3]
+    tau = -k[:, :3] @ e[:3] - k[:, 3:] @ e[3:] - b_inv @ (a_hat @ vel)
+    c, s = np.cos(e[5]), np.sin(e[5])
+    over_ground = np.array([c * nu[0] - s * nu[1], s * nu[0] + c * nu[1]])
+    pos = over_ground - vel[:2] - vel[2] * np.array([-e[4], e[3]])
+    return np.concatenate([a @ nu + b @ tau, pos, [e[2]]])
+
+
+def ekf_ode_moments(vehicle, velocities, durations, times, rtol=1e-10, atol=1e-14):
+    """The extended (mean-path) moment ODEs integrated with solve_ivp: ṁ = F(m),
+    Σ̇ = A(m)Σ + ΣA(m)ᵀ + W with A by central differences of :func:`local_drift_np`,
+    maneuver by maneuver with (44)-(45). ``times`` sorted. Returns mean (K, 6), cov."""
+    w = np.zeros((6, 6))
+    w[:3, :3] = np.asarray(vehicle.noise)
+    velocities = np.asarray(velocities, float)
+    durations = np.asarray(durations, float)
+    times = np.asarray(times, float)
+    mean, cov = np.zeros(6), np.zeros((6, 6))
+    out_m, out_c = np.full((len(times), 6), np.nan), np.full((len(times), 6, 6), np.nan)
+    start = 0.0
+    for j, (vel, dur) in enumerate(zip(velocities, durations)):
+        def jac(e, vel=vel, h=1e-6):
+            cols = [(local_drift_np(vehicle, vel, e + h * np.eye(6)[i])
+                     - local_drift_np(vehicle, vel, e - h * np.eye(6)[i])) / (2 * h)
+                    for i in range(6)]
+            return np.stack(cols, 1)
+
+        def rhs(t, y, vel=vel, jac=jac):
+            e, s = y[:6], y[6:].reshape(6, 6)
+            a = jac(e)
+            return np.concatenate([local_drift_np(vehicle, vel, e),
+                                   (a @ s + s @ a.T + w).ravel()])
+
+        end = start + dur
+        sel = ((times >= start) if j == 0 else (times > start)) & (times <= end)
+        if dur > 0:
+            sol = scipy.integrate.solve_ivp(rhs, (0.0, dur), np.concatenate([mean, cov.ravel()]),
+                                            method="DOP853", rtol=rtol, atol=atol,
+                                            t_eval=np.unique(np.concatenate(
+                                                [times[sel] - start, [dur]])))
+            assert sol.success, sol.message
+            for i in np.nonzero(sel)[0]:
+                col = np.argmin(np.abs(sol.t - (times[i] - start)))
+                out_m[i], out_c[i] = sol.y[:6, col], sol.y[6:, col].reshape(6, 6)
+            mean, cov = sol.y[:6, -1].copy(), sol.y[6:, -1].reshape(6, 6).copy()
+        if j + 1 < len(durations):
+            mean = mean - _jump(vel, velocities[j + 1])
+        start = end
+    return out_m, out_c

@@ -232,7 +232,8 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
     new, phi, q = jax.vmap(lambda m_, j, f, h_: mean_step(
         vehicle, a0, d, velocities, tables, m_, j, f, h_))(m, idx, rows, h)
     cov = congruence(phi, cov) + q
-    ok = ok & jnp.all(ok_ops)
+    # The heading check covers the whole internal grid, not only the requested times.
+    ok = ok & jnp.all(ok_ops) & jnp.all(jnp.abs(means[:, 5]) < MAX_HEADING_ERROR)
     tau = jnp.clip(times - starts[idx], 0.0, durations[idx])
     reference = compose(start_poses(velocities, durations)[idx], arc(velocities[idx], tau))
     return new.astype(dtype), cov, reference, ok & moments_ok(new, cov)

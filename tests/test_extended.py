@@ -1,0 +1,163 @@
+"""The extended propagation (linearised about the nonlinear mean path), against an
+independent numpy/solve_ivp integration of its ODEs, the paper's closed form where they
+must agree, and the nonlinear Monte Carlo where they must not."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import fully_actuated
+
+import uncertainty_jax as uj
+from _reference import a0_d_w, ekf_ode_moments, local_drift_np
+from uncertainty_jax._dynamics import error_dynamics
+from uncertainty_jax._nonlinear import local_drift, local_jacobian
+
+
+@pytest.mark.parametrize("make", [uj.towing_tank, fully_actuated,
+                                  lambda: uj.towing_tank_estimated(jnp.array([1.0, -0.5, 0.3]))],
+                         ids=["tank", "fully actuated", "model error"])
+def test_drift_linearises_to_the_papers_coefficients(make):
+    """At e₀ = 0 the autodiff Jacobian of the nonlinear drift is A₀ (27) and the drift is
+    d (39), (43); away from 0 the drift is the hand-written one."""
+    veh = make()
+    vel = jnp.array([0.3, 0.02, 0.2])
+    a0, d, _ = error_dynamics(veh, vel)
+    zero = jnp.zeros(6)
+    np.testing.assert_allclose(local_jacobian(veh, vel, zero), a0, atol=1e-12)
+    np.testing.assert_allclose(local_drift(veh, vel, zero), d, atol=1e-14)
+    ref_a0, ref_d, _ = a0_d_w(veh, np.asarray(vel))
+    np.testing.assert_allclose(a0, ref_a0, atol=1e-12)
+    e = np.array([0.05, -0.03, 0.02, 0.1, -0.2, 0.4])
+    np.testing.assert_allclose(local_drift(veh, vel, jnp.asarray(e)),
+                               local_drift_np(veh, vel, e), atol=1e-13)
+
+
+def test_matches_the_moment_odes_integrated_independently(tank, paper):
+    """Against solve_ivp (DOP853, rtol 1e-10) on ṁ = F(m), Σ̇ = A(m)Σ + ΣA(m)ᵀ + W: the
+    second-order steps on 0.1 s agree to ~5e-5 m in the mean and ~1e-4 in the std."""
+    times = np.linspace(0.0, 30.0, 121)
+    ref_m, ref_c = ekf_ode_moments(tank, paper.velocities, paper.durations, times)
+    out = uj.propagate(tank, paper, times, linearization="mean")
+    assert bool(out.valid)
+    np.testing.assert_allclose(out.mean, ref_m, atol=1e-4)
+    std, ref_std = np.sqrt(out.cov[1:, [3, 4, 5], [3, 4, 5]]), np.sqrt(ref_c[1:, [3, 4, 5], [3, 4, 5]])
+    np.testing.assert_allclose(std, ref_std, rtol=5e-4)
+    # Times in any order, off the internal grid; a 4x finer grid is 16x closer (order 2).
+    perm = np.random.default_rng(0).permutation(times.size)
+    fine = uj.propagate(tank, paper, times[perm], linearization="mean", num_steps=1201)
+    inv = np.argsort(perm)
+    for coarse_x, fine_x, ref_x in ((out.mean, fine.mean[inv], ref_m),
+                                    (out.cov, fine.cov[inv], ref_c)):
+        e_coarse = np.abs(np.asarray(coarse_x) - ref_x).max()
+        e_fine = np.abs(np.asarray(fine_x) - ref_x).max()
+        assert e_fine < e_coarse / 10, (e_coarse, e_fine)
+
+
+def test_equals_the_closed_form_where_the_mean_stays_on_the_reference(tank):
+    """A straight plan at one speed, without model error, keeps m ≡ 0, where both
+    linearisations are the same; the extended steps then reproduce the exact closed form,
+    across maneuver ends and zero-duration padding."""
+    plan = uj.Plan([[0.3, 0.0, 0.0], [0.3, 0.0, 0.0], [0.3, 0.0, 0.0]], [4.0, 3.3, 0.0])
+    times = np.array([0.0, 1.234, 4.0, 4.0001, 7.3])
+    exact = uj.propagate(tank, plan, times)
+    ext = uj.propagate(tank, plan, times, linearization="mean", num_steps=17)
+    np.testing.assert_allclose(ext.mean, exact.mean, atol=1e-12)
+    np.testing.assert_allclose(ext.cov, exact.cov, atol=1e-12)
+    np.testing.assert_allclose(ext.reference, exact.reference, atol=1e-12)
+
+
+def test_batches_jit_and_derivatives(tank, paper):
+    vel = np.stack([paper.velocities] * 3)
+    dur = np.asarray(paper.durations) * np.array([[1.0], [0.83], [1.17]])
+    times = dur.sum(-1, keepdims=True) * np.array([0.2, 0.55, 0.9])
+    out = uj.propagate(tank, uj.Plan(vel, dur), times, linearization="mean", num_steps=201)
+    for i in range(3):
+        one = uj.propagate(tank, uj.Plan(vel[i], dur[i]), times[i], linearization="mean",
+                           num_steps=201)
+        np.testing.assert_allclose(out.cov[i], one.cov, rtol=1e-12, atol=1e-15)
+    jitted = jax.jit(lambda d: uj.propagate(tank, uj.Plan(vel, d), times,
+                                            linearization="mean", num_steps=201).cov)(dur)
+    np.testing.assert_allclose(jitted, out.cov, rtol=1e-12, atol=1e-15)
+
+    def var(d):
+        return uj.propagate(tank, uj.Plan(paper.velocities, d), [24.33], linearization="mean",
+                            num_steps=301).cov[0, 4, 4]
+
+    d0 = jnp.asarray([10.02, 9.97, 10.01])  # grid times off the maneuver ends
+    g = np.asarray(jax.grad(var)(d0))
+    h = 1e-5
+    fd = [(float(var(d0.at[i].add(h))) - float(var(d0.at[i].add(-h)))) / (2 * h)
+          for i in range(3)]
+    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-8)
+    gv = jax.grad(lambda v: uj.propagate(tank, uj.Plan(v, d0), [24.33], linearization="mean",
+                                         num_steps=301).mean[0, 4])(paper.velocities)
+    assert np.all(np.isfinite(gv)) and abs(float(gv[1, 2])) > 0
+
+
+def test_float32(tank, paper):
+    times = np.linspace(0.0, 30.0, 31)
+    f32 = lambda t: jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), t)  # noqa: E731
+    p64 = uj.propagate(tank, paper, times, linearization="mean")
+    p32 = uj.propagate(f32(tank), f32(paper), times.astype(np.float32),
+                       linearization="mean")
+    assert p32.cov.dtype == jnp.float32
+    np.testing.assert_allclose(p32.cross_track_std[1:], p64.cross_track_std[1:], rtol=1e-3)
+    np.testing.assert_allclose(p32.mean[:, 4], p64.mean[:, 4], atol=1e-4)
+
+
+def test_bad_input_and_a_vehicle_that_cannot_follow(tank, paper):
+    with pytest.raises(ValueError, match=r"linearization must be one of \('mean', 'reference'\)"):
+        uj.propagate(tank, paper, [1.0], linearization="ekf")
+    with pytest.raises(ValueError, match="linearization must be one of"):
+        uj.pass_probability(tank, paper, [uj.Segment([4.48, 0.0], [4.48, 2.5])],
+                            linearization="about")
+    with pytest.raises(ValueError, match="num_steps"):
+        uj.propagate(tank, paper, [1.0], linearization="mean", num_steps=2)
+    # A yaw rate the rudder cannot hold: the mean heading error leaves ±π/2, where the
+    # model of a vehicle following its reference no longer holds. Flagged, never a number.
+    spin = uj.Plan([[0.3, 0.0, 0.0], [0.3, 0.0, 4.0]], [2.0, 6.0])
+    out = uj.propagate(tank, spin, [1.0], linearization="mean")  # flagged from the grid
+    assert not bool(out.valid) and np.all(np.isnan(out.mean))
+    p = uj.pass_probability(tank, spin, [uj.Segment([4.0, 0.0], [4.0, 1.0])])
+    assert np.isnan(float(p))
+
+
+@pytest.mark.slow
+def test_follows_the_nonlinear_plant_in_the_turn(tank, paper):
+    """Against the nonlinear Monte Carlo, in and after the turn of plan (48): the mean
+    path within 3 mm (the paper's linearisation is 10-15 mm off), the cross-track std
+    within 2 % (noise-driven nonlinearity leaves ~1.3 %), both closer than the paper's."""
+    times = np.linspace(12.0, 26.0, 15)
+    n = 10000
+    runs = uj.simulate(tank, paper, times, jax.random.key(11), n, dt=0.01)
+    mc_mean, mc_cov = (np.asarray(x) for x in runs.statistics())
+    ext = uj.propagate(tank, paper, times, linearization="mean")
+    ref = uj.propagate(tank, paper, times)
+    se = np.sqrt(mc_cov[:, 4, 4] / n)
+    err_ext = np.abs(np.asarray(ext.mean[:, 4]) - mc_mean[:, 4])
+    err_ref = np.abs(np.asarray(ref.mean[:, 4]) - mc_mean[:, 4])
+    assert np.all(err_ext < 0.003 + 4 * se), err_ext
+    assert err_ref.max() > 0.01 and err_ext.max() < 0.3 * err_ref.max()
+    std_mc = np.sqrt(mc_cov[:, 4, 4])
+    rel_ext = np.abs(np.asarray(ext.cross_track_std) / std_mc - 1)
+    rel_ref = np.abs(np.asarray(ref.cross_track_std) / std_mc - 1)
+    # The std's own sampling error is 1/sqrt(2n) = 0.7 % relative.
+    assert rel_ext.max() < 0.02 + 4 / np.sqrt(2 * n), rel_ext
+    assert rel_ext.max() < rel_ref.max()
+
+
+@pytest.mark.slow
+def test_pass_probability_follows_the_nonlinear_plant(tank, paper):
+    """The Table I wall: the default (extended) P_pass is within 0.01 of the nonlinear
+    Monte Carlo (plus its sampling error), where the paper's linearisation is ~0.05 low."""
+    wall = uj.Segment([4.45, 1.0], [4.45, 3.4])
+    n = 20000
+    runs = uj.simulate(tank, paper, np.linspace(0.0, 30.0, 1501), jax.random.key(12), n,
+                       dt=0.01)
+    frac = float(runs.pass_fraction([wall]))
+    se = np.sqrt(frac * (1 - frac) / n)
+    p = float(uj.pass_probability(tank, paper, [wall]))
+    p_ref = float(uj.pass_probability(tank, paper, [wall], linearization="reference"))
+    assert abs(p - frac) < 0.01 + 3 * se, (p, frac, se)
+    assert frac - p_ref > 0.03
