@@ -93,7 +93,7 @@ def scenarios():
         "tight: wall outside the turn": (names[1], [wall_beside(tight, 12.0, -0.42, 1.0)]),
         "tight: box inside the turn": (names[1], [box_beside(tight, 11.5, 0.12, 0.3, 0.4)]),
         "fast: wall along the first leg": (names[2], [wall_beside(fast, 5.0, 0.15, 3.0)]),
-        "fast: box outside the turn": (names[2], [box_beside(fast, 12.0, -0.32, 0.4, 1.0)]),
+        "fast: box outside the turn": (names[2], [box_beside(fast, 12.0, -0.20, 0.4, 1.0)]),
         "coupled: wall outside the turn": (names[3], [wall_beside(coupled, 11.5, 0.20, 1.5)]),
         "coupled: wall inside the turn": (names[3], [wall_beside(coupled, 11.5, -0.16, 1.2)]),
         "coupled: box along the last leg": (names[3], [box_beside(coupled, 19.0, 0.17, 0.3,

@@ -18,6 +18,7 @@ since it takes minutes to make).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -67,6 +68,8 @@ def main(argv=None):
     parser.add_argument("--chunk", type=int, default=8000)
     parser.add_argument("--out", default=os.path.join(HERE, "results",
                                                       "reference_fidelity_mc.json"))
+    parser.add_argument("--plans", nargs="*", help="rerun only these plans (by the start "
+                        "of their names), keeping the others from --out")
     args = parser.parse_args(argv)
     import jax
 
@@ -75,7 +78,13 @@ def main(argv=None):
 
     table = scenarios()
     plans, scen = {}, {}
+    if args.plans:
+        with open(args.out) as f:
+            old = json.load(f)
+        plans, scen = old["plans"], old["scenarios"]
     for seed, (pname, (vname, vel, dur)) in enumerate(PLANS.items()):
+        if args.plans and not any(pname.startswith(p) for p in args.plans):
+            continue
         names = [n for n, (p, _) in table.items() if p == pname]
         vehicle = make_vehicle(vname)
         plan = uj.Plan(np.asarray(vel, float), np.asarray(dur, float))

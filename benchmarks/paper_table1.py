@@ -51,14 +51,15 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     import uncertainty_jax as uj
     from uncertainty_jax._plotting import corridor_figure
-    from uncertainty_jax._risk import pass_probability_from_moments
     from _reference import linear_pass_mc
 
     vehicle, plan = uj.towing_tank(), uj.paper_plan()
     wall = uj.Segment(*WALL)
     times = np.linspace(0.0, 30.0, 301)
 
-    analytic = jax.jit(lambda p: uj.pass_probability(vehicle, p, [wall]))
+    # The paper's method: moments linearised about the reference.
+    analytic = jax.jit(lambda p: uj.pass_probability(vehicle, p, [wall],
+                                                     linearization="reference"))
     first, steady = timed(lambda: analytic(plan), repeat=20)
     p_analytic = float(analytic(plan))
     moments = uj.propagate(vehicle, plan, times)
@@ -66,9 +67,9 @@ def main(argv=None):
     def mc(runs, key):
         s = uj.simulate(vehicle, plan, times, key, runs, dt=0.1)
         mean, cov = s.statistics()
-        stats = pass_probability_from_moments(
+        stats = uj.pass_probability_from_moments(
             type("M", (), {"mean": mean, "cov": cov, "reference": moments.reference})(),
-            plan, [wall])
+            plan, [wall], linearization="reference")
         return s, stats, s.pass_fraction([wall])
 
     rows = []

@@ -80,6 +80,21 @@ def test_pass_accuracy_benchmark_quick(tmp_path):
 
 
 @pytest.mark.slow
+def test_fidelity_benchmark_quick(tmp_path):
+    data = _run_quick(tmp_path, "fidelity")
+    rows = data["rows"]
+    assert len(rows) == 3 and data["mc_samples"] >= 40_000
+    # On the paper's wall beyond the turn the default is within 0.01 of the nonlinear
+    # Monte Carlo and the paper's linearisation is not: the column order is meaningful.
+    wall = rows[0]
+    assert abs(wall["default"] - wall["mc"]) < 0.01 < abs(wall["paper"] - wall["mc"])
+    err = data["moments"][wall["plan"]]
+    assert err["mean"]["mean_error_m"] < 0.003 < err["reference"]["mean_error_m"]
+    assert err["mean"]["std_error_rel"] < err["reference"]["std_error_rel"]
+    assert data["cost"]["median_s"]["mean"] > 0 and data["cost"]["plans"] == 64
+
+
+@pytest.mark.slow
 def test_planner_benchmark_quick(tmp_path):
     data = _run_quick(tmp_path, "planner")
     assert data["library"]["max_rel_diff"] < 1e-9

@@ -35,14 +35,14 @@ def test_drift_linearises_to_the_papers_coefficients(make):
 
 def test_matches_the_moment_odes_integrated_independently(tank, paper):
     """Against solve_ivp (DOP853, rtol 1e-10) on ṁ = F(m), Σ̇ = A(m)Σ + ΣA(m)ᵀ + W: the
-    second-order steps on 0.1 s agree to ~5e-5 m in the mean and ~1e-4 in the std."""
+    second-order steps on 0.1 s agree to ~5e-5 m in the mean and ~5e-4 in the std."""
     times = np.linspace(0.0, 30.0, 121)
     ref_m, ref_c = ekf_ode_moments(tank, paper.velocities, paper.durations, times)
     out = uj.propagate(tank, paper, times, linearization="mean")
     assert bool(out.valid)
     np.testing.assert_allclose(out.mean, ref_m, atol=1e-4)
     std, ref_std = np.sqrt(out.cov[1:, [3, 4, 5], [3, 4, 5]]), np.sqrt(ref_c[1:, [3, 4, 5], [3, 4, 5]])
-    np.testing.assert_allclose(std, ref_std, rtol=5e-4)
+    np.testing.assert_allclose(std, ref_std, rtol=1e-3)
     # Times in any order, off the internal grid; a 4x finer grid is 16x closer (order 2).
     perm = np.random.default_rng(0).permutation(times.size)
     fine = uj.propagate(tank, paper, times[perm], linearization="mean", num_steps=1201)

@@ -62,7 +62,9 @@ def main(argv=None) -> int:
         # Table I: the wall is our choice (the paper does not give its position).
         wall = uj.Segment([4.48, 0.0], [4.48, 2.5])
         p_pass = float(uj.pass_probability(vehicle, plan, [wall]))
-        print(f"P_pass of the wall X = 4.48 m, 0 <= Y <= 2.5 m (cf. Table I): {p_pass:.4f}")
+        p_paper = float(uj.pass_probability(vehicle, plan, [wall], linearization="reference"))
+        print(f"P_pass of the wall X = 4.48 m, 0 <= Y <= 2.5 m (cf. Table I): {p_pass:.4f} "
+              f"(linearised about the mean path; the paper's linearisation: {p_paper:.4f})")
 
         if not args.no_plot:
             try:

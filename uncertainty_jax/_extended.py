@@ -19,13 +19,14 @@ paper's propagation exactly.
 - mean, exponential Heun: with ``N(e) = F(e) − A₀e − d``, ``Φ = e^{A₀h}`` and
   ``G = ∫₀^h e^{A₀s} ds``, ``m* = Φm + G(d + N(m))`` and
   ``m⁺ = Φm + G(d + ½(N(m) + N(m*)))``;
-- covariance, Strang splitting of ``A(m) = A₀ + ΔA``: a half step of the exact
-  reference-linear flow ``(Φ_{h/2}, Q_{h/2})`` (the operators of ``_transition``), then
-  ``Σ ← B Σ Bᵀ`` with ``B = e^{hΔA(m_mid)}`` (a third-order series; ``‖hΔA‖`` is small),
-  then the other half step.
+- covariance, splitting ``A(m) = A₀ + ΔA``: the exact reference-linear flow
+  ``Σ ← ΦΣΦᵀ + Q`` (the operators of ``_transition``) and ``Σ ← BΣBᵀ`` with
+  ``B = e^{hΔA(m_mid)}`` (a third-order series; ``‖hΔA‖`` is small), in alternating
+  order from step to step, so that every pair of steps is a symmetric composition; the
+  partial step to a requested time (:func:`moments_at`) is a Strang step.
 
-Both are second-order in ``h``. The grid of the risk (301 times) is fine enough: against
-``solve_ivp`` on the ODEs above the cross-track std agrees to about 10⁻⁴ relative.
+Both are second order in ``h``: on plan (48) with 0.1 s steps the cross-track std is
+within 3·10⁻⁴ (relative) of ``solve_ivp`` on the ODEs above, 4·10⁻⁵ at 0.05 s (tests).
 """
 
 from __future__ import annotations
@@ -77,8 +78,10 @@ class GridSchedule(NamedTuple):
     phi_half: jax.Array    # (4M, 6, 6) e^{A₀h/2} per (kind, maneuver)
     q_half: jax.Array      # (4M, 6, 6) the noise integral over h/2
     phi: jax.Array         # (4M, 6, 6) e^{A₀h}
+    q: jax.Array           # (4M, 6, 6) the noise integral over h
     g: jax.Array           # (4M, 6, 6) ∫₀^h e^{A₀s} ds
     jumps: jax.Array       # (M, 6) the jump −Δν_r after each maneuver (zero after the last)
+    idle: jax.Array        # () the table row of zero length
     ok: jax.Array          # () the operators are within their doublings
 
 
@@ -111,9 +114,10 @@ def grid_schedule(a0, w, velocities, durations, num_times, squarings):
     # boundaries (each at most once per maneuver).
     lengths = jnp.zeros((4, num), dtype).at[_SPACING].set(spacing)
     lengths = lengths.at[jnp.where(kind > 0, kind, 4), idx].set(h, mode="drop")
-    lengths = lengths.reshape(-1)
-    phi_h, g_h, q_h, ok_ops = transition(jnp.tile(a0, (4, 1, 1)), None, w, 0.5 * lengths,
-                                         squarings, integral=True)
+    # One more row of zero length: the inert step that pads the events to pairs.
+    lengths = jnp.append(lengths.reshape(-1), 0.0)
+    phi_h, g_h, q_h, ok_ops = transition(jnp.concatenate([jnp.tile(a0, (4, 1, 1)), a0[:1]]),
+                                         None, w, 0.5 * lengths, squarings, integral=True)
     jumps = jnp.concatenate([velocities[1:] - velocities[:-1], jnp.zeros((1, 3), dtype)])
     jumps = jnp.concatenate([jumps, jnp.zeros_like(jumps)], axis=-1)
     inverse = jnp.argsort(order)
@@ -121,22 +125,25 @@ def grid_schedule(a0, w, velocities, durations, num_times, squarings):
     out_idx = jnp.concatenate([jnp.zeros((1,), idx.dtype), idx[place]])
     return GridSchedule(idx, kind * num + idx, h, right_b & (idx < num - 1), grid_sorted,
                         place, boundary, out_idx, grid, phi_h, q_h, mm(phi_h, phi_h),
-                        g_h + mm(phi_h, g_h), jumps, jnp.all(ok_ops))
+                        congruence(phi_h, q_h) + q_h, g_h + mm(phi_h, g_h), jumps,
+                        jnp.asarray(4 * num), jnp.all(ok_ops))
 
 
 def mean_step(vehicle, a0, d, velocities, sched, m, j, f, h, *, nonlinear=True):
-    """One step of the mean and the step's linearised flow; see the module docstring.
+    """One step of the mean, and the correction of the step's linearised flow; see the
+    module docstring.
 
-    Returns ``(m⁺, Φ_k, Q_k)``: the new mean (before any jump), and the transition and
-    noise integral of the linearised error ``δe⁺ = Φ_k δe + w_k``, so that any Gaussian
-    population of errors maps as ``μ⁺ = m⁺ + Φ_k(μ − m)``, ``Σ⁺ = Φ_k Σ Φ_kᵀ + Q_k``.
-    With ``nonlinear=False`` it is the paper's linear step about the reference.
+    Returns ``(m⁺, B)``: the new mean (before any jump), and ``B = e^{hΔA}`` with
+    ``ΔA = A(m_mid) − A₀``, the factor that the linearised error's flow adds to the
+    reference-linear one (:func:`flow_cov`). With ``nonlinear=False`` it is the paper's
+    linear step about the reference (``B = I``).
     """
     a, dj = a0[j], d[j]
-    ph, qh, p, gg = sched.phi_half[f], sched.q_half[f], sched.phi[f], sched.g[f]
-    lin = mv(p, m)
+    lin = mv(sched.phi[f], m)
+    gg = sched.g[f]
+    eye = jnp.eye(6, dtype=m.dtype)
     if not nonlinear:
-        return lin + mv(gg, dj), p, sched.q_half[f] + congruence(ph, qh)
+        return lin + mv(gg, dj), eye
     nu = velocities[j]
 
     def n(e):
@@ -146,9 +153,13 @@ def mean_step(vehicle, a0, d, velocities, sched, m, j, f, h, *, nonlinear=True):
     pred = lin + mv(gg, dj + n0)
     new = lin + mv(gg, dj + 0.5 * (n0 + n(pred)))
     x = h * (local_jacobian(vehicle, nu, 0.5 * (m + new)) - a)
-    b = jnp.eye(6, dtype=m.dtype) + x + 0.5 * mm(x, x + mm(x, x) / 3.0)
-    bh = mm(b, ph)
-    return new, mm(ph, bh), congruence(ph, congruence(b, qh)) + qh
+    x2 = mm(x, x)
+    return new, eye + x + 0.5 * x2 + mm(x2, x) / 6.0
+
+
+def flow_cov(ph, b, qh, cov):
+    """``Σ ← Φ_{h/2} B (Φ_{h/2} Σ Φ_{h/2}ᵀ + Q_{h/2}) Bᵀ Φ_{h/2}ᵀ + Q_{h/2}`` (Strang)."""
+    return congruence(ph, congruence(b, congruence(ph, cov) + qh)) + qh
 
 
 def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings):
@@ -160,16 +171,33 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings):
     mean0 = jnp.where(ok, mean0, jnp.nan)
     cov0 = jnp.where(ok, cov0, jnp.nan)
 
-    def step(carry, x):
-        m, cov = carry
+    def one(m, cov, x, b_first):
         j, f, h, jump = x
-        new, phi, q = mean_step(vehicle, a0, d, velocities, sched, m, j, f, h)
-        cov = congruence(phi, cov) + q
-        new = new - jnp.where(jump, sched.jumps[j], 0.0)
-        return (new, cov), (new, pack_sym(cov))
+        new, b = mean_step(vehicle, a0, d, velocities, sched, m, j, f, h)
+        phi, q = sched.phi[f], sched.q[f]
+        if b_first:
+            cov = congruence(phi, congruence(b, cov)) + q
+        else:
+            cov = congruence(b, congruence(phi, cov) + q)
+        return new - jnp.where(jump, sched.jumps[j], 0.0), cov
+
+    def pair(carry, x):
+        # Two steps, the correction B after the linear flow, then before it: a
+        # symmetric composition, second order like Strang's, at 2/3 of its products.
+        m, cov = carry
+        m1, cov1 = one(m, cov, jax.tree.map(lambda v: v[0], x), False)
+        m2, cov2 = one(m1, cov1, jax.tree.map(lambda v: v[1], x), True)
+        return (m2, cov2), (jnp.stack([m1, m2]), jnp.stack([pack_sym(cov1), pack_sym(cov2)]))
 
     xs = (sched.idx, sched.op_index, sched.h, sched.jump)
-    _, (means, covs) = jax.lax.scan(step, (mean0, cov0), xs)
+    events = sched.h.shape[0]
+    if events % 2:  # pad with an inert step: zero length, no jump
+        xs = (jnp.append(xs[0], xs[0][-1]), jnp.append(xs[1], sched.idle),
+              jnp.append(xs[2], 0.0), jnp.append(xs[3], False))
+    xs = jax.tree.map(lambda v: v.reshape((-1, 2) + v.shape[1:]), xs)
+    _, (means, covs) = jax.lax.scan(pair, (mean0, cov0), xs)
+    means = means.reshape((-1, 6))[:events]
+    covs = covs.reshape((-1, covs.shape[-1]))[:events]
     return sched, (a0, d, w), ok, mean0, cov0, means, covs
 
 
@@ -226,12 +254,11 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
     h = times - base_t  # >= 0 by the choice of base; unclipped, for exact derivatives
     phi_h, g_h, q_h, ok_ops = transition(a0[idx], None, w, 0.5 * h, squarings,
                                          integral=True)
-    tables = sched._replace(phi_half=phi_h, q_half=q_h, phi=mm(phi_h, phi_h),
-                            g=g_h + mm(phi_h, g_h))
+    tables = sched._replace(phi=mm(phi_h, phi_h), g=g_h + mm(phi_h, g_h))
     rows = jnp.arange(times.shape[0])
-    new, phi, q = jax.vmap(lambda m_, j, f, h_: mean_step(
+    new, b = jax.vmap(lambda m_, j, f, h_: mean_step(
         vehicle, a0, d, velocities, tables, m_, j, f, h_))(m, idx, rows, h)
-    cov = congruence(phi, cov) + q
+    cov = flow_cov(phi_h, b, q_h, cov)
     # The heading check covers the whole internal grid, not only the requested times.
     ok = ok & jnp.all(ok_ops) & jnp.all(jnp.abs(means[:, 5]) < MAX_HEADING_ERROR)
     tau = jnp.clip(times - starts[idx], 0.0, durations[idx])

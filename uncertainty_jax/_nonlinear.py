@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._plan import rotation
+from ._linalg import mv
 
 
 def closed_loop_drift(vehicle, nu_r, pose_r, state):
@@ -21,14 +21,21 @@ def closed_loop_drift(vehicle, nu_r, pose_r, state):
     rotation, and ``τ = −K_ν(ν − ν_r) − K_η0 J(ψ_r)ᵀ(η − η_r) − b̂_inv â ν_r``.
     """
     nu, eta = state[:3], state[3:]
-    j_r = rotation(pose_r[2])
-    e_local = j_r.T @ (eta - pose_r)
+    # Products as broadcast-reduces (``_linalg.mv``) and rotations written out: under
+    # vmap a batched ``@`` of these tiny matrices is one library call per matrix on XLA's
+    # CPU backend, and this drift is evaluated at every step of every path or plan.
+    e_local = _rotate(-pose_r[2], eta - pose_r)
     k = vehicle.gains
-    tau = (-k[:, :3] @ (nu - nu_r) - k[:, 3:] @ e_local
-           - vehicle.feedforward_inverse @ (vehicle.model_damping @ nu_r))
-    nu_dot = vehicle.damping @ nu + vehicle.input_matrix @ tau
-    eta_dot = rotation(eta[2]) @ nu
-    return jnp.concatenate([nu_dot, eta_dot])
+    tau = (-mv(k[:, :3], nu - nu_r) - mv(k[:, 3:], e_local)
+           - mv(vehicle.feedforward_inverse, mv(vehicle.model_damping, nu_r)))
+    nu_dot = mv(vehicle.damping, nu) + mv(vehicle.input_matrix, tau)
+    return jnp.concatenate([nu_dot, _rotate(eta[2], nu)])
+
+
+def _rotate(psi, x):
+    """``J(ψ) x`` of (2) for one 3-vector."""
+    c, s = jnp.cos(psi), jnp.sin(psi)
+    return jnp.stack([c * x[0] - s * x[1], s * x[0] + c * x[1], x[2]])
 
 
 def local_drift(vehicle, nu_r, e):
