@@ -27,7 +27,9 @@ np.testing.assert_allclose(np.asarray(o2.cov), np.asarray(ref.cov), rtol=1e-12, 
 wall = uj.Segment([1.0, -1.0], [1.0, 1.0])
 p = jax.jit(lambda a, b: uj.pass_probability(v, uj.Plan(a, b), [wall]))(sv, sd)
 assert len(p.sharding.device_set) == 4
-np.testing.assert_allclose(np.asarray(p), np.asarray(uj.pass_probability(v, uj.Plan(vel, dur), [wall])), rtol=1e-12)
+# Some of these plans pass the wall with P ~ 1e-62, where the rounding of the log-space
+# sums (different per shard) shows at the 1e-12 relative level.
+np.testing.assert_allclose(np.asarray(p), np.asarray(uj.pass_probability(v, uj.Plan(vel, dur), [wall])), rtol=1e-10)
 lib = uj.ManeuverLibrary(v, vel[:8, 0], dur[:8, 0])
 seq = jax.device_put(lib.enumerate(2), NamedSharding(mesh, P("plans")))
 lo = jax.jit(lib.propagate)(seq)
