@@ -39,7 +39,9 @@ class Moments:
       only be seen at run time (under ``jit``), or where the static number of doublings
       was too small; every field is NaN there. It is also False where the moments
       overflowed (an unstable closed loop over a long plan); those entries hold the
-      overflowed values (inf or NaN).
+      overflowed values (inf or NaN). With ``linearization="mean"`` it is also False (and
+      every field NaN) where the mean heading error leaves ±π/2 anywhere on the internal
+      grid: the vehicle no longer follows its reference there.
 
     **Derived** (computed on access, from ``mean``, ``cov`` and ``reference``):
 

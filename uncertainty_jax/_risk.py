@@ -2,12 +2,14 @@
 
 The linearised model makes the vehicle's global position a Gaussian process
 ``p(t) = r(t) + J(ψ_r) e_xy(t)`` (23), and, because the position rows of (25) carry no
-noise, it is mean-square differentiable with
+noise, it is mean-square differentiable with ``ṗ = J(ψ_r) R(ψ_e)(ν_r + ν_e)_xy`` (2),
+linearised about the reference,
 
-    ṗ = J(ψ_r) [ν_r + ν_e + ψ_e (−v_r, u_r)]_xy                       (from (2), (29))
+    ṗ ≈ J(ψ_r) [ν_r + ν_e + ψ_e (−v_r, u_r)]_xy                       (from (2), (29))
 
+or about the mean error (``linearization="mean"``, with the moments of ``_extended``),
 so at each time ``(p, ṗ)`` is jointly Gaussian, with mean and covariance linear in the
-moments ``ē₀, Σ₀`` of :func:`propagate`.
+moments ``ē₀, Σ₀``.
 
 Estimators (``estimator=``):
 
@@ -20,13 +22,19 @@ Estimators (``estimator=``):
       ν = Σ_edges ∫ f_{s(t)}(0) E[(κ ṡ)⁺ 1{τ(t) ∈ [0, L]} | s(t) = 0] dt
 
   with ``s`` the signed distance to the edge's line, ``τ`` the position along it, and
-  ``κ`` the counted direction: into a polygon; away from the side of a wall that the
-  paths are on (see :func:`_segment_side`), plus the entries into the strip behind a
-  wall through its end lines (:func:`_end_entries`). An obstacle met in one place is
+  ``κ`` the counted direction. For a polygon: into it. An obstacle met in one place is
   crossed at most once per path (a path that crosses comes back the other way), so
   ``P_fail = ν`` there — Rice's upper bound ``P(N >= 1) <= E[N]``, attained — continued
   smoothly past ``ν = 0.9``. Obstacles are taken as independent:
   ``P_pass = P(start outside) · Π_obstacles (1 − ν_o)``.
+
+  A wall is touched from either side, and a path can reach its far side around an end
+  without touching it (a short wall inside a turn), or touch it, come back and touch it
+  again (a long wall alongside). So for a wall ``ν`` counts *first* touches, from a
+  balance of the untouched paths on each side of its line, ``U±`` (``U± = P(s ≷ 0)``
+  at the start, :func:`_segment_first_crossings`): per time, the Rice intensities of the
+  crossings of the line through the wall (touches) and around it (changes of side), in
+  each direction, times the untouched share ``U±/P(s ≷ 0)`` of the side they leave.
 - ``"poisson"``: the classical out-crossing approximation of structural reliability
   (O. Ditlevsen & H. O. Madsen, *Structural Reliability Methods*, 1996, ch. 15): the
   counted crossings form a Poisson stream, ``P_pass = P(start outside) · exp(−Σ ν)``.
@@ -252,17 +260,54 @@ def _segment_side(m, p, a, u, n, length):
     return jax.lax.stop_gradient(side.astype(m.dtype)), mode
 
 
-def _end_entries(m, p, a, u, n, length, side):
-    """log rates of paths entering the strip behind a segment through its two end
-    lines (without touching it): such a path is behind the wall, and its next crossing
-    of the segment, back towards the front, is a first one. Counting these entries bounds
-    that case from above. Returns the two end lines as edges for :func:`_edge_rates`:
-    ``(points, directions, normals, lengths, kappas)``, each a pair."""
-    reach = 1e6 * (length + 1.0)  # the strip behind, in effect a half-line
-    behind = -side[:, None] * n
-    normal = jnp.broadcast_to(u, behind.shape)
-    return ((a, a + length * u), (behind, behind), (normal, normal), (reach, reach),
-            (jnp.ones_like(side), -jnp.ones_like(side)))
+def _segment_first_crossings(m, p, a, u, n, length, weights):
+    """log of the per-time rate of first touches of a wall, by a balance of the paths
+    that have touched nothing on either side of its line (per time, (K,)).
+
+    ``U±`` (untouched, on the ± side) change by the crossings of the line: through the
+    wall (a touch: removed) or around its ends (a change of side). Of the paths that
+    cross at a time, the untouched share is taken as ``U±/S±`` with ``S± = P(s ≷ 0)``
+    (mixing within a side). Returns ``log(first touches_k / w_k)``.
+    """
+    k = m.shape[0]
+    dtype = m.dtype
+    reach = 1e6 * (length + 1.0)
+    starts = jnp.stack([a, a, a - reach * u, a - reach * u, a + length * u, a + length * u])
+    lengths = jnp.stack([length, length, reach, reach, reach, reach])
+    kappas = jnp.asarray([1.0, -1.0] * 3, dtype)
+    rates = _edge_rates(m, p, starts, jnp.broadcast_to(u, (6, k, 2)),
+                        jnp.broadcast_to(n, (6, k, 2)), lengths,
+                        jnp.broadcast_to(kappas[:, None], (6, k)))
+    h = jnp.exp(rates + jnp.log(weights))  # (6, K): span ±, before ±, after ±
+    span_up, span_down = h[0], h[1]        # − → + and + → − through the wall
+    out_up, out_down = h[2] + h[4], h[3] + h[5]
+    s_mean = jnp.sum((m[:, :2] - a) * n, -1)
+    sigma = jnp.sqrt(jnp.sum(mv(p[:, :2, :2], n) * n, -1))
+    s_plus, s_minus = ndtr(s_mean / sigma), ndtr(-s_mean / sigma)
+    tiny = jnp.finfo(dtype).tiny
+
+    def share(untouched, side):
+        # U/S, 1 where the side is (all but) empty. The double where, and a threshold
+        # whose square is still a normal number, keep the derivative −U/S² finite.
+        empty = side < 1e3 * jnp.sqrt(tiny)
+        return jnp.where(empty, 1.0, jnp.clip(untouched / jnp.where(empty, 1.0, side),
+                                              0.0, 1.0))
+
+    def step(carry, x):
+        u_plus, u_minus = carry
+        sp, sm, up, dn, oup, odn = x
+        r_plus, r_minus = share(u_plus, sp), share(u_minus, sm)
+        u_plus = jnp.maximum(u_plus - r_plus * (dn + odn) + r_minus * oup, 0.0)
+        u_minus = jnp.maximum(u_minus - r_minus * (up + oup) + r_plus * odn, 0.0)
+        return (u_plus, u_minus), (r_plus, r_minus)
+
+    init = (s_plus[0], s_minus[0])
+    _, (r_plus, r_minus) = jax.lax.scan(step, init, (s_plus, s_minus, span_up, span_down,
+                                                     out_up, out_down))
+    # In log space, so that a far wall's tiny rates stay exact (log_failure).
+    log_r_plus = jnp.log(jnp.maximum(r_plus, tiny))
+    log_r_minus = jnp.log(jnp.maximum(r_minus, tiny))
+    return jnp.logaddexp(log_r_plus + rates[1], log_r_minus + rates[0])
 
 
 def _edge_rates(m, p, a, u, n, length, kappa):
@@ -296,16 +341,8 @@ def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_fai
             if per_time:
                 region.append(_region_probability(m_pos, p_pos, verts))
                 continue
-            # The wall itself, then the two end lines (one vmapped program for all three).
-            ends = _end_entries(m, p, a, u, n, length, side)
-            k = m.shape[0]
-            rates = _edge_rates(m, p, jnp.stack([a, *ends[0]]),
-                                jnp.stack([jnp.broadcast_to(u, (k, 2)), *ends[1]]),
-                                jnp.stack([jnp.broadcast_to(n, (k, 2)), *ends[2]]),
-                                jnp.stack([length, *ends[3]]), jnp.stack([-side, *ends[4]]))
-            # While the mean sweeps past an end, paths passing it are not behind the wall.
-            rates = rates.at[1:].set(jnp.where(mode == _PENDING, -jnp.inf, rates[1:]))
-            log_rates.append(list(rates))
+            # First touches, from the balance of untouched paths on either side.
+            log_rates.append([_segment_first_crossings(m, p, a, u, n, length, weights)])
             # Only where the mean path has hit the wall is being behind it a sure failure.
             capping.append(jnp.where(mode == _LOCKED,
                                      _log_exit_bound(m_pos, p_pos, verts), 0.0))
