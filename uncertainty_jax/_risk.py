@@ -127,7 +127,8 @@ def _log_crossing_rate(m, p, a, u, n, length, kappa):
 
     ``m`` (K, 4), ``p`` (K, 4, 4): moments of ``(p, ṗ)``; the edge: start ``a`` (2,),
     direction ``u`` and normal ``n`` ((2,) or per time (K, 2)), ``length``; ``kappa``
-    (K,) = ±1, the counted sign of ``ṡ = n·ṗ``.
+    (K,) = ±1, the counted sign of ``ṡ = n·ṗ``; or (K, D), several directions at once,
+    sharing the conditioning and the nodes, for a result (K, D).
     """
     u, n = jnp.broadcast_to(u, m[:, :2].shape), jnp.broadcast_to(n, m[:, :2].shape)
     zeros = jnp.zeros_like(n)
@@ -159,7 +160,10 @@ def _log_crossing_rate(m, p, a, u, n, length, kappa):
     md = m2[:, 1:] + (c2[:, 0, 1] / st)[:, None] * zeta
     vd = jnp.maximum(c2[:, 1, 1] - c2[:, 0, 1] ** 2 / vt, tiny)
     sd = jnp.sqrt(vd)[:, None]
-    log_e = jnp.log(sd) + log_h(kappa[:, None] * md / sd)
+    if kappa.ndim == 2:
+        md, sd = md[:, None, :], sd[:, None, :]
+        log_density, log_mass = log_density[:, None], log_mass[:, None]
+    log_e = jnp.log(sd) + log_h(kappa[..., None] * md / sd)
     log_avg = jax.scipy.special.logsumexp(log_e + jnp.log(w), axis=-1)
     return log_density + log_mass + log_avg
 
@@ -272,13 +276,14 @@ def _segment_first_crossings(m, p, a, u, n, length, weights):
     k = m.shape[0]
     dtype = m.dtype
     reach = 1e6 * (length + 1.0)
-    starts = jnp.stack([a, a, a - reach * u, a - reach * u, a + length * u, a + length * u])
-    lengths = jnp.stack([length, length, reach, reach, reach, reach])
-    kappas = jnp.asarray([1.0, -1.0] * 3, dtype)
-    rates = _edge_rates(m, p, starts, jnp.broadcast_to(u, (6, k, 2)),
-                        jnp.broadcast_to(n, (6, k, 2)), lengths,
-                        jnp.broadcast_to(kappas[:, None], (6, k)))
-    h = jnp.exp(rates + jnp.log(weights))  # (6, K): span ±, before ±, after ±
+    # The wall, and the line before and after it; both directions at once.
+    starts = jnp.stack([a, a - reach * u, a + length * u])
+    lengths = jnp.stack([length, reach, reach])
+    kappas = jnp.broadcast_to(jnp.asarray([1.0, -1.0], dtype), (3, k, 2))
+    rates = _edge_rates(m, p, starts, jnp.broadcast_to(u, (3, k, 2)),
+                        jnp.broadcast_to(n, (3, k, 2)), lengths, kappas)  # (3, K, 2)
+    rates = jnp.moveaxis(rates, -1, 1).reshape(6, k)  # span ±, before ±, after ±
+    h = jnp.exp(rates + jnp.log(weights))
     span_up, span_down = h[0], h[1]        # − → + and + → − through the wall
     out_up, out_down = h[2] + h[4], h[3] + h[5]
     s_mean = jnp.sum((m[:, :2] - a) * n, -1)
