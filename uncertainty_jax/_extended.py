@@ -70,16 +70,13 @@ class GridSchedule(NamedTuple):
     op_index: jax.Array    # (E,) row of the operator tables
     h: jax.Array           # (E,) step length
     jump: jax.Array        # (E,) bool: a transition (44)-(45) follows the step
-    is_output: jax.Array   # (E,) bool: the step ends at a grid time
     place: jax.Array       # (K − 1,) the event that ends at each grid time after 0
     boundary: jax.Array    # (M,) the event that ends at each maneuver's end
     out_idx: jax.Array     # (K,) maneuver of each grid time (left limits)
     grid: jax.Array        # (K,) the grid times
-    phi_half: jax.Array    # (4M, 6, 6) e^{A₀h/2} per (kind, maneuver)
-    q_half: jax.Array      # (4M, 6, 6) the noise integral over h/2
-    phi: jax.Array         # (4M, 6, 6) e^{A₀h}
-    q: jax.Array           # (4M, 6, 6) the noise integral over h
-    g: jax.Array           # (4M, 6, 6) ∫₀^h e^{A₀s} ds
+    phi: jax.Array         # (4M + 1, 6, 6) e^{A₀h} per (kind, maneuver), and idle
+    q: jax.Array           # (4M + 1, 6, 6) the noise integral over h
+    g: jax.Array           # (4M + 1, 6, 6) ∫₀^h e^{A₀s} ds
     jumps: jax.Array       # (M, 6) the jump −Δν_r after each maneuver (zero after the last)
     idle: jax.Array        # () the table row of zero length
     ok: jax.Array          # () the operators are within their doublings
@@ -123,28 +120,23 @@ def grid_schedule(a0, w, velocities, durations, num_times, squarings):
     inverse = jnp.argsort(order)
     place, boundary = inverse[: num_times - 1], inverse[num_times - 1:]
     out_idx = jnp.concatenate([jnp.zeros((1,), idx.dtype), idx[place]])
-    return GridSchedule(idx, kind * num + idx, h, right_b & (idx < num - 1), grid_sorted,
-                        place, boundary, out_idx, grid, phi_h, q_h, mm(phi_h, phi_h),
+    return GridSchedule(idx, kind * num + idx, h, right_b & (idx < num - 1),
+                        place, boundary, out_idx, grid, mm(phi_h, phi_h),
                         congruence(phi_h, q_h) + q_h, g_h + mm(phi_h, g_h), jumps,
                         jnp.asarray(4 * num), jnp.all(ok_ops))
 
 
-def mean_step(vehicle, a0, d, velocities, sched, m, j, f, h, *, nonlinear=True):
+def mean_step(vehicle, a0, d, velocities, sched, m, j, f, h):
     """One step of the mean, and the correction of the step's linearised flow; see the
     module docstring.
 
     Returns ``(m⁺, B)``: the new mean (before any jump), and ``B = e^{hΔA}`` with
     ``ΔA = A(m_mid) − A₀``, the factor that the linearised error's flow adds to the
-    reference-linear one (:func:`flow_cov`). With ``nonlinear=False`` it is the paper's
-    linear step about the reference (``B = I``).
+    reference-linear one.
     """
-    a, dj = a0[j], d[j]
+    a, dj, nu = a0[j], d[j], velocities[j]
     lin = mv(sched.phi[f], m)
     gg = sched.g[f]
-    eye = jnp.eye(6, dtype=m.dtype)
-    if not nonlinear:
-        return lin + mv(gg, dj), eye
-    nu = velocities[j]
 
     def n(e):
         return local_drift(vehicle, nu, e) - mv(a, e) - dj
@@ -154,7 +146,7 @@ def mean_step(vehicle, a0, d, velocities, sched, m, j, f, h, *, nonlinear=True):
     new = lin + mv(gg, dj + 0.5 * (n0 + n(pred)))
     x = h * (local_jacobian(vehicle, nu, 0.5 * (m + new)) - a)
     x2 = mm(x, x)
-    return new, eye + x + 0.5 * x2 + mm(x2, x) / 6.0
+    return new, jnp.eye(6, dtype=m.dtype) + x + 0.5 * x2 + mm(x2, x) / 6.0
 
 
 def flow_cov(ph, b, qh, cov):
@@ -216,7 +208,7 @@ def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarin
                                                   mean0, cov0, squarings)
     mean = jnp.concatenate([mean0[None], means[sched.place]])
     cov = jnp.concatenate([cov0[None], unpack_sym(covs[sched.place], 6)])
-    reference = grid_reference(velocities, durations, sched)
+    reference = reference_at(velocities, durations, sched.out_idx, sched.grid)
     return mean, cov, reference, sched.out_idx, ok & moments_ok(mean, cov)
 
 
@@ -232,7 +224,6 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
     """
     sched, (a0, d, w), ok, mean0, cov0, means, covs = _run(
         vehicle, velocities, durations, num_steps, mean0, cov0, squarings)
-    dtype = a0.dtype
     num = durations.shape[0]
     ends = jnp.cumsum(durations)
     starts = ends - durations
@@ -261,9 +252,8 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
     cov = flow_cov(phi_h, b, q_h, cov)
     # The heading check covers the whole internal grid, not only the requested times.
     ok = ok & jnp.all(ok_ops) & jnp.all(jnp.abs(means[:, 5]) < MAX_HEADING_ERROR)
-    tau = jnp.clip(times - starts[idx], 0.0, durations[idx])
-    reference = compose(start_poses(velocities, durations)[idx], arc(velocities[idx], tau))
-    return new.astype(dtype), cov, reference, ok & moments_ok(new, cov)
+    reference = reference_at(velocities, durations, idx, times)
+    return new, cov, reference, ok & moments_ok(new, cov)
 
 
 def input_ok(velocities, durations):
@@ -280,10 +270,8 @@ def moments_ok(mean, cov):
     return heading_ok & finite
 
 
-def grid_reference(velocities, durations, sched):
-    """The exact reference pose at the grid times, (K, 3)."""
-    ends = jnp.cumsum(durations)
-    starts = ends - durations
-    idx, t = sched.out_idx, sched.grid
-    tau = jnp.clip(t - starts[idx], 0.0, durations[idx])
+def reference_at(velocities, durations, idx, times):
+    """The exact reference pose at ``times`` (K,) in maneuvers ``idx`` (K,): (K, 3)."""
+    starts = jnp.cumsum(durations) - durations
+    tau = jnp.clip(times - starts[idx], 0.0, durations[idx])
     return compose(start_poses(velocities, durations)[idx], arc(velocities[idx], tau))

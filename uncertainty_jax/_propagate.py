@@ -19,7 +19,8 @@ from ._vehicle import Vehicle
 
 _MOMENT_FIELDS = ["mean", "cov", "reference", "valid"]
 #: Longest step (seconds) of the extended propagation's default internal grid; its error
-#: is second order in the step (about 10⁻⁴ of the cross-track std at 0.1 s, plan (48)).
+#: is second order in the step (3·10⁻⁴ of the cross-track std at 0.1 s on plan (48),
+#: against solve_ivp on the same ODEs).
 MEAN_STEP = 0.1
 
 

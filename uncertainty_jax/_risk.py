@@ -442,8 +442,9 @@ def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings,
     times, nu_r, weights = _grid_inputs(velocities, durations, num_times)
     about_mean = linearization == "mean"
     if about_mean:
-        mean, cov, reference, _, valid = grid_moments(vehicle, velocities, durations,
-                                                      num_times, mean0, cov0, squarings[1])
+        mean, cov, reference, idx, valid = grid_moments(vehicle, velocities, durations,
+                                                        num_times, mean0, cov0, squarings[1])
+        nu_r = velocities[idx]  # the maneuvers the moments were stepped in
     else:
         moments = _propagate_one(vehicle, velocities, durations, times, mean0, cov0,
                                  squarings, "uniform")
