@@ -91,14 +91,15 @@ def floors(jax, jnp, dtype, batch, times, repeat):
     measured apart from it:
 
     - ``product_ns``: one batched 6x6 product per plan, as the library writes it
-      (``_linalg.mm`` in a Horner-like loop of 20 steps over ``batch`` matrices);
+      (a broadcast-reduce, as in ``_linalg.mm``, in a Horner-like loop of 20 steps over ``batch`` matrices);
     - ``fill_gbps``: the rate of writing a fresh array of the size of the many-times
       output, (batch, times, 6, 6).
 
     Multiplying the product count of the algorithm by ``product_ns``, and the output size
     by the fill rate, gives a floor on ``propagate``'s cost on this device with XLA: the
     time that the products and the output alone take, with no other work at all."""
-    from uncertainty_jax._linalg import mm
+    def mm(x, y):  # as the library writes its products: a fused broadcast-reduce
+        return jnp.sum(x[..., :, :, None] * y[..., None, :, :], axis=-2)
 
     steps = 20
     rng = np.random.default_rng(1)
@@ -135,7 +136,8 @@ def main(argv=None):
 
     jax, jnp, dtype = setup_jax(args.dtype)
     import uncertainty_jax as uj
-    from uncertainty_jax._propagate import _host_squarings
+    # The algorithm's static choices, for the floor analysis (internal, non-underscore).
+    from uncertainty_jax._batching import host_squarings
     from uncertainty_jax._transition import taylor_degree
 
     vehicle = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), uj.towing_tank())
@@ -198,7 +200,7 @@ def main(argv=None):
     x = jnp.ones((size, size), dtype)
     _, gemm = timed(lambda: x @ x, repeat=args.repeat)
     gemm_gflops = 2 * size**3 / gemm / 1e9
-    s_full, _ = _host_squarings(vehicle, plan.velocities, plan.durations, total)
+    s_full, _ = host_squarings(vehicle, plan.velocities, plan.durations, total)
     degree_q, degree_p = taylor_degree(dtype), taylor_degree(dtype, contraction=1.0)
     flops = flops_final_time(3, s_full, degree_q, degree_p)
     achieved = flops / (rows["final_time"]["propagate_us_per_plan"] * 1e-6) / 1e9
@@ -209,7 +211,7 @@ def main(argv=None):
 
     # Floors: the products and the output alone, at XLA's measured rates on this device.
     floor = floors(jax, jnp, dtype, args.batch, args.times, args.repeat)
-    _, s_step = _host_squarings(vehicle, plan.velocities, plan.durations, grid)
+    _, s_step = host_squarings(vehicle, plan.velocities, plan.durations, grid)
     many = products_many_times(3, args.times, s_full, s_step, degree_q, degree_p)
     write_us = floor["output_bytes_per_plan_many_times"] / (floor["fill_gbps"] * 1e9) * 1e6
     floor.update({

@@ -2,7 +2,8 @@
 
 Two objectives, each differentiated with ``jax.grad`` with respect to all reference
 velocities (and durations) of a batch of plans, jitted, against the same jitted forward
-pass in the same run:
+pass in the same run (and checked against a central difference along a random direction
+of the durations):
 
 - **moments**: the sum over ``--batch`` random plans of the final cross-track variance
   (``propagate``, final time);
@@ -51,11 +52,18 @@ def main(argv=None):
         f_first, f_med = timed(lambda: forward(vel, dur), repeat=args.repeat)
         g_first, g_med = timed(lambda: grad(vel, dur), repeat=args.repeat)
         gv, gd = grad(vel, dur)
+        # The gradient is checked, not only timed: a central difference along a random
+        # direction of the durations.
+        step = 1e-5 * jnp.asarray(np.random.default_rng(7).standard_normal(dur.shape), dtype)
+        fd = float(forward(vel, dur + step) - forward(vel, dur - step)) / 2.0
+        directional = float(jnp.sum(gd * step))
+        fd_err = abs(fd - directional) / max(abs(fd), 1e-300)
         row = {"objective": name, "batch": batch,
                "forward_us_per_plan": f_med / batch * 1e6,
                "grad_us_per_plan": g_med / batch * 1e6, "grad_over_forward": g_med / f_med,
                "forward_compile_s": f_first - f_med, "grad_compile_s": g_first - g_med,
-               "grad_finite": bool(np.all(np.isfinite(gv)) and np.all(np.isfinite(gd)))}
+               "grad_finite": bool(np.all(np.isfinite(gv)) and np.all(np.isfinite(gd))),
+               "grad_fd_rel_err": fd_err}
         rows.append(row)
         print(f"{name:>8}: forward {row['forward_us_per_plan']:9.2f} us/plan, grad "
               f"{row['grad_us_per_plan']:9.2f} us/plan = {row['grad_over_forward']:.2f}x "

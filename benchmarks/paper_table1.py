@@ -50,7 +50,6 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     import uncertainty_jax as uj
-    from uncertainty_jax._plotting import corridor_figure
     from _reference import linear_pass_mc
 
     vehicle, plan = uj.towing_tank(), uj.paper_plan()
@@ -120,8 +119,15 @@ def main(argv=None):
           f"(paper: {PAPER[1000][2] / PAPER['analytic'][1]:.0f}x)")
 
     png = os.path.splitext(args.out)[0] + ".png"
-    corridor_figure(moments, times, png, samples=samples[100], obstacles=[wall],
-                    title="Plan (48), 1σ corridor and 100 Monte Carlo paths (cf. Fig. 2)")
+    import matplotlib
+
+    matplotlib.use("Agg")  # a script: write the file, no window
+    import matplotlib.pyplot as plt
+
+    fig = uj.plot_corridor(moments, times, samples=samples[100], obstacles=[wall],
+                           title="Plan (48), 1σ corridor and 100 Monte Carlo paths")
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
     print(f"wrote {png}")
     write_json(args.out, {
         "environment": environment(np.float64), "wall": WALL,

@@ -51,10 +51,24 @@ def naive_jax(vehicle, velocities, durations):
     """vmapped jax.scipy.linalg.expm per maneuver (augmented + Van Loan), for scale."""
     import jax
     import jax.numpy as jnp
-    from uncertainty_jax._dynamics import error_dynamics
+    a, b, k = vehicle.damping, vehicle.input_matrix, vehicle.gains
+    mismatch = a - b @ vehicle.feedforward_inverse @ vehicle.model_damping
+    w = jnp.zeros((6, 6), a.dtype).at[:3, :3].set(vehicle.noise)
+
+    def error_dynamics(vel):  # (27), (39), (43), written out for this baseline
+        top = jnp.broadcast_to(jnp.concatenate([a - b @ k[:, :3], -b @ k[:, 3:]], -1),
+                               vel.shape[:1] + (3, 6))
+        u, v, r = vel[:, 0], vel[:, 1], vel[:, 2]
+        zero = jnp.zeros_like(u)
+        s_t = jnp.stack([jnp.stack([zero, r, -v], -1), jnp.stack([-r, zero, u], -1),
+                         jnp.stack([zero, zero, zero], -1)], -2)  # S_ν(ν_r)ᵀ
+        low = jnp.concatenate([jnp.broadcast_to(jnp.eye(3, dtype=a.dtype), s_t.shape), s_t],
+                              -1)
+        d = jnp.concatenate([vel @ mismatch.T, jnp.zeros_like(vel)], -1)
+        return jnp.concatenate([top, low], -2), d
 
     def one(vel, dur):
-        a0, d, w = error_dynamics(vehicle, vel)
+        a0, d = error_dynamics(vel)
         mean, cov = jnp.zeros(6, a0.dtype), jnp.zeros((6, 6), a0.dtype)
         for j in range(vel.shape[0]):
             aug = jnp.zeros((7, 7), a0.dtype).at[:6, :6].set(a0[j]).at[:6, 6].set(d[j])

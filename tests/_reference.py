@@ -1,5 +1,5 @@
 """Independent references: numpy/scipy/python-control code that shares nothing with the
-library, written from the paper's equations (as restated in shared/paper/NOTES.md)."""
+library, written from the paper's equations (Greytak & Hover, ICRA 2009)."""
 
 import numpy as np
 import scipy.integrate

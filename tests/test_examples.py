@@ -5,11 +5,13 @@ import pathlib
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_main_job_prints_table_and_writes_png(tmp_path):
     png = tmp_path / "fig.png"
     proc = subprocess.run([sys.executable, "-m", "uncertainty_jax", "--png", str(png)],
@@ -25,16 +27,39 @@ def test_main_job_prints_table_and_writes_png(tmp_path):
     assert 0.8 < p_pass < 0.95
 
 
-@pytest.mark.parametrize("notebook", sorted((ROOT / "notebooks").glob("*.ipynb")),
-                         ids=lambda p: p.name)
+def _notebook_params():
+    # quickstart runs in the default suite; the others, which run Monte Carlo, library
+    # scoring and tuning, are slow.
+    for path in sorted((ROOT / "notebooks").glob("*.ipynb")):
+        marks = () if path.name == "quickstart.ipynb" else (pytest.mark.slow,)
+        yield pytest.param(path, id=path.name, marks=marks)
+
+
+def _images(nb):
+    return sum("image/png" in out.get("data", {}) for cell in nb.cells
+               for out in cell.get("outputs", []))
+
+
+@pytest.mark.parametrize("notebook", list(_notebook_params()))
 def test_notebook_executes(notebook):
+    """Committed executed, with its figures; runs again top to bottom without error and
+    draws the same figures."""
     nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
-    nb = nbformat.read(notebook, as_version=4)
-    for cell in nb.cells:  # committed without outputs
-        assert not cell.get("outputs"), f"{notebook.name} has committed outputs"
-    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
-                            resources={"metadata": {"path": str(ROOT / "notebooks")}}).execute()
+    pytest.importorskip("nbclient")
+    sys.path.insert(0, str(ROOT / "notebooks"))
+    try:
+        from run import execute
+    finally:
+        sys.path.pop(0)
+    committed = nbformat.read(notebook, as_version=4)
+    code = [c for c in committed.cells if c.cell_type == "code"]
+    assert all(c.get("execution_count") for c in code), \
+        f"{notebook.name} is committed unexecuted: run python notebooks/run.py"
+    errors = [o for c in code for o in c.outputs if o.get("output_type") == "error"]
+    assert not errors, f"{notebook.name} is committed with errors"
+    assert _images(committed) >= 1, f"{notebook.name} is committed without its figures"
+    fresh = execute(notebook)  # raises CellExecutionError on any failing cell
+    assert _images(fresh) == _images(committed)
 
 
 def _run_quick(tmp_path, script, *extra):
@@ -125,9 +150,16 @@ def test_baselines_benchmark_quick(tmp_path):
 @pytest.mark.slow
 def test_scaling_benchmark_quick(tmp_path):
     data = _run_quick(tmp_path, "scaling")
-    sweeps = {r["sweep"] for r in data["results"]}
-    assert sweeps == {"batch", "maneuvers", "times"}
-    assert all(r["us_per_plan"] > 0 for r in data["results"])
+    # Every point of the quick sweeps (batch 1, 4; maneuvers 1, 2; times 1, 5) is there,
+    # with the sizes it was asked for, a finite cost and a compile time apart.
+    got = {(r["sweep"], r[r["sweep"]]) for r in data["results"]}
+    assert got == {("batch", 1), ("batch", 4), ("maneuvers", 1), ("maneuvers", 2),
+                   ("times", 1), ("times", 5)}
+    for r in data["results"]:
+        assert r["batch"] == (r["batch"] if r["sweep"] == "batch" else 4)
+        assert r["maneuvers_per_plan"] == (r["maneuvers"] if r["sweep"] == "maneuvers" else 3)
+        assert r["times_per_plan"] == (r["times"] if r["sweep"] == "times" else 1)
+        assert np.isfinite(r["us_per_plan"]) and r["us_per_plan"] > 0 and r["compile_s"] >= 0
     assert (tmp_path / "scaling.png").stat().st_size > 10_000
 
 
@@ -136,8 +168,11 @@ def test_gradient_benchmark_quick(tmp_path):
     rows = _run_quick(tmp_path, "gradient")["results"]
     assert [r["objective"] for r in rows] == ["moments", "risk"]
     assert all(r["grad_finite"] and r["grad_over_forward"] > 0 for r in rows)
+    # The timed gradients are the right ones.
+    assert all(r["grad_fd_rel_err"] < 1e-5 for r in rows), [r["grad_fd_rel_err"] for r in rows]
 
 
+@pytest.mark.slow
 def test_readme_python_examples_run():
     """Every ```python block of the README runs as written, in order, in one namespace."""
     import re

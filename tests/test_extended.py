@@ -67,6 +67,7 @@ def test_equals_the_closed_form_where_the_mean_stays_on_the_reference(tank):
     np.testing.assert_allclose(ext.reference, exact.reference, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_batches_jit_and_derivatives(tank, paper):
     vel = np.stack([paper.velocities] * 3)
     dur = np.asarray(paper.durations) * np.array([[1.0], [0.83], [1.17]])
@@ -119,6 +120,7 @@ def test_bad_input_and_a_vehicle_that_cannot_follow(tank, paper):
     spin = uj.Plan([[0.3, 0.0, 0.0], [0.3, 0.0, 4.0]], [2.0, 6.0])
     out = uj.propagate(tank, spin, [1.0], linearization="mean")  # flagged from the grid
     assert not bool(out.valid) and np.all(np.isnan(out.mean))
+    assert int(out.result) == uj.RESULTS.heading_out_of_range
     p = uj.pass_probability(tank, spin, [uj.Segment([4.0, 0.0], [4.0, 1.0])])
     assert np.isnan(float(p))
 

@@ -29,6 +29,7 @@ def test_compositions_equal_propagate_on_the_equivalent_plan(tank, library):
     assert bool(np.all(out.valid))
 
 
+@pytest.mark.slow
 def test_batch_shapes_times_and_risk(tank, library):
     seqs = library.sample(jax.random.key(0), 12, 4).reshape(3, 4, 4)
     out = library.propagate(seqs)

@@ -100,9 +100,13 @@ def test_paper_plan_cross_track_std_within_a_few_percent(tank, paper):
 
 
 def test_chunks_equal_one_batch(tank, paper):
-    a = uj.simulate(tank, paper, [30.0], jax.random.key(3), 10, dt=0.1, chunk_size=4)
-    assert a.local.shape == (10, 1, 6)
-    assert np.all(np.isfinite(np.asarray(a.local)))
+    times = [5.0, 30.0]
+    a = uj.simulate(tank, paper, times, jax.random.key(3), 10, dt=0.1, chunk_size=4)
+    b = uj.simulate(tank, paper, times, jax.random.key(3), 10, dt=0.1)
+    assert a.local.shape == (10, 2, 6) and a.pose.shape == (10, 2, 3)
+    np.testing.assert_allclose(a.local, b.local, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(a.pose, b.pose, rtol=1e-12, atol=1e-15)
+    assert float(np.std(np.asarray(a.local[:, 1, 4]))) > 0  # the paths differ
 
 
 def test_bad_input(tank, paper):

@@ -74,9 +74,14 @@ def test_paper_forms_fail_where_ours_holds():
     veh = stiff_vehicle()
     a0, d, w = a0_d_w(veh, [0.3, 0.0, 0.0])
     steady = control.lyap(a0, w)
-    paper = y2y1_cov(a0, w, np.zeros((6, 6)), 10.0)
     ours = uj.propagate(veh, uj.Plan([[0.3, 0.0, 0.0]], [10.0]), [10.0]).cov[0]
     assert rel_err(ours, steady) < 1e-9
+    # Y₁ is numerically singular here: numpy <= 2.4 inverts it into a wrong finite
+    # number, numpy 2.5 raises. Either way the paper's form fails.
+    try:
+        paper = y2y1_cov(a0, w, np.zeros((6, 6)), 10.0)
+    except np.linalg.LinAlgError:
+        return
     assert not rel_err(paper, steady) < 1e-3
 
 
@@ -102,6 +107,11 @@ def test_unstable_closed_loop_grows_and_is_reported():
     out = check_against_ode(unstable, plan, times, tol=1e-7)
     var = np.asarray(out.cov[:, 4, 4])
     assert var[-1] > 100 * var[2]
+    assert int(out.result) == uj.RESULTS.successful
+    # Long enough, the moments overflow: reported, with the overflowed values kept.
+    long = uj.propagate(unstable, uj.Plan(plan.velocities, [8.0, 4000.0]), [4008.0])
+    assert int(long.result) == uj.RESULTS.nonfinite and not bool(long.valid)
+    assert not np.all(np.isfinite(np.asarray(long.cov)))
 
 
 def test_final_time_matches_expm_loop(tank):

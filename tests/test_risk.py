@@ -72,6 +72,7 @@ def test_polyline_hits_edge_cases():
 
 # -- against Monte Carlo of the linearised model ---------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("obstacle", [WALL, SQUARE, TIP], ids=["wall", "square", "tip"])
 def test_rice_matches_linear_model_monte_carlo(tank, paper, obstacle):
     frac, se = linear_pass_mc(tank, paper.velocities, paper.durations, [obstacle],
@@ -89,6 +90,7 @@ def test_rice_matches_linear_model_monte_carlo(tank, paper, obstacle):
         assert est["marginal"] > frac - 4 * se
 
 
+@pytest.mark.slow
 def test_start_inside_a_polygon_has_zero_pass_probability(tank, paper):
     start = uj.Polygon([[-1.0, -0.5], [1.0, -0.5], [1.0, 0.5], [-1.0, 0.5]])
     for est in ("rice", "poisson", "marginal", "union"):
@@ -106,6 +108,7 @@ def test_wall_tangent_to_the_mean_path(tank, paper):
     assert abs(p - frac) < 0.03 + 4 * se
 
 
+@pytest.mark.slow
 def test_grid_convergence(tank, paper):
     coarse = uj.pass_probability(tank, paper, [lib(TIP)], num_times=301)
     fine = uj.pass_probability(tank, paper, [lib(TIP)], num_times=1201)
@@ -114,6 +117,7 @@ def test_grid_convergence(tank, paper):
 
 # -- transforms, batching, dtypes -------------------------------------------------------
 
+@pytest.mark.slow
 def test_batched_equals_loop_and_composes_with_jit_and_vmap(tank):
     rng = np.random.default_rng(0)
     vel = np.asarray(uj.paper_plan().velocities) * rng.uniform(0.9, 1.1, (2, 3, 1, 1))
@@ -132,6 +136,7 @@ def test_batched_equals_loop_and_composes_with_jit_and_vmap(tank):
     np.testing.assert_allclose(mapped.reshape(2, 3), out, rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_blocked_forward_pass_equals_single_plans_and_forward_mode_matches_fd(tank, paper):
     # 70 plans: one full block of the forward pass (64) and a remainder of 6.
     rng = np.random.default_rng(3)
@@ -152,6 +157,7 @@ def test_blocked_forward_pass_equals_single_plans_and_forward_mode_matches_fd(ta
     assert abs(float(tangent) - fd) <= 1e-5 * max(1.0, abs(fd))
 
 
+@pytest.mark.slow
 def test_float32_agrees_with_float64(tank, paper):
     f32 = lambda x: jax.tree.map(lambda y: jnp.asarray(y, jnp.float32), x)  # noqa: E731
     for ob in (WALL, SQUARE, TIP):
@@ -171,6 +177,7 @@ def _fd(f, x, h=1e-5):
     return g
 
 
+@pytest.mark.slow
 def test_gradients_match_finite_differences(tank, paper):
     # Durations off the round numbers: where a risk-grid time falls exactly on a maneuver
     # end, the extended propagation's grid steps split differently on either side, and
@@ -186,6 +193,7 @@ def test_gradients_match_finite_differences(tank, paper):
     assert g_vel[1, 0] < 0  # a faster turn swings wider, towards the wall
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("x, regime", [(3.9, "hit"), (4.48, "mid"), (6.0, "far")])
 def test_gradients_are_finite_and_well_signed(tank, paper, x, regime):
     """Moving the wall away raises P_pass (lowers log P_fail) in every regime, even
@@ -209,6 +217,7 @@ def test_gradients_are_finite_and_well_signed(tank, paper, x, regime):
 
 # -- the nonlinear plant -----------------------------------------------------------------
 
+@pytest.mark.slow
 def test_monte_carlo_counting_agrees_where_the_plant_is_near_linear(tank):
     """On a straight plan the mean error is ~0 and the heading error small, so the
     nonlinear plant is close to its linearisation: the fraction of simulated paths that
@@ -237,6 +246,7 @@ def test_bad_arguments(tank, paper):
         uj.pass_probability(tank, uj.Plan(paper.velocities, jnp.zeros(3)), [lib(WALL)])
 
 
+@pytest.mark.slow
 def test_chunked_path_equals_one_call(tank):
     rng = np.random.default_rng(1)
     vel = np.asarray(uj.paper_plan().velocities) * rng.uniform(0.9, 1.1, (2, 9, 1, 1))

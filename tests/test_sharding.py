@@ -5,7 +5,10 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
 
+
+@pytest.mark.slow
 def test_sharded_batches_stay_sharded_and_equal_unsharded():
     script = pathlib.Path(__file__).with_name("_sharding_script.py")
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")

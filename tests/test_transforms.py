@@ -15,6 +15,7 @@ import uncertainty_jax as uj
 from conftest import random_plans
 
 
+@pytest.mark.slow
 def test_vmap_equals_loop(tank):
     rng = np.random.default_rng(0)
     plans = random_plans(rng, 5)
@@ -46,6 +47,7 @@ def objective(tank, times):
     return f
 
 
+@pytest.mark.slow
 def test_gradients_match_finite_differences(tank, paper):
     # Times strictly inside maneuvers: the moments are smooth there.
     times = jnp.array([5.0, 15.0, 24.0, 29.0])
@@ -82,8 +84,9 @@ def test_invalid_values_under_jit_are_flagged(tank, paper):
     bad_dur = f(paper.velocities, paper.durations.at[1].set(-1.0), jnp.array([1.0]))
     bad_vel = f(paper.velocities.at[0, 0].set(jnp.nan), paper.durations, jnp.array([1.0]))
     for out in (bad_time, bad_dur, bad_vel):
-        assert not bool(out.valid)
+        assert not bool(out.valid) and int(out.result) == uj.RESULTS.invalid_input
         assert bool(jnp.all(jnp.isnan(out.cov)))
+    assert int(ok.result) == uj.RESULTS.successful
 
 
 DEADLOCK_SCRIPT = textwrap.dedent("""
@@ -107,7 +110,8 @@ DEADLOCK_SCRIPT = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_large_batches_called_repeatedly_do_not_hang():
-    """jaxlib 0.10.0-0.10.2 hang on the second call of such a batch (shared/FACTS.md)."""
+    """jaxlib 0.10.0-0.10.2 hung on the second call of such a batch on our 2-core CPUs
+    (a large jitted, vmapped scan with expm inside); pyproject.toml rules them out."""
     env = dict(os.environ)
     proc = subprocess.run([sys.executable, "-c", DEADLOCK_SCRIPT], capture_output=True,
                           text=True, timeout=300, env=env)

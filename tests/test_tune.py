@@ -6,6 +6,7 @@ import pytest
 import uncertainty_jax as uj
 
 
+@pytest.mark.slow
 def test_tunes_the_paper_plan_past_a_wall(tank, paper):
     wall = uj.Segment([4.455, 0.0], [4.455, 2.5])
     goal = np.array([1.315, 3.957])  # where plan (48) ends

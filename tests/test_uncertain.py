@@ -58,6 +58,7 @@ def test_aggregate_equals_python_loop_with_control_lqr():
         assert rel(out.cov[0], c_ref) < 1e-9
 
 
+@pytest.mark.slow
 def test_extreme_nodes_are_accurate():
     """The corners of the order-6 grid put b̂ at ±66 % of nominal: stiff, very different
     closed loops. Each must still match solve_ivp over the 30 s paper plan."""
@@ -77,6 +78,7 @@ def test_extreme_nodes_are_accurate():
         assert rel(one.cov, c_ref) < 1e-7 and rel(one.mean, m_ref) < 1e-7
 
 
+@pytest.mark.slow
 def test_convergence_with_order():
     plan = uj.paper_plan()
     std = []
@@ -94,6 +96,7 @@ def test_convergence_with_order():
     assert std[-1] > std[0]
 
 
+@pytest.mark.slow
 def test_nodes_times_plans_and_gradient():
     rng = np.random.default_rng(3)
     vel = np.stack([rng.uniform(0.2, 0.4, (3, 3)), np.zeros((3, 3)),
@@ -132,7 +135,7 @@ def test_unstable_nodes_are_reported():
     with pytest.warns(RuntimeWarning, match="unstable at 16 of 64 nodes"):
         out = uj.propagate_uncertain(flippy, nodes, weights, uj.paper_plan(), [30.0])
     np.testing.assert_array_equal(np.asarray(out.stable), expected)
-    assert not bool(out.valid)
+    assert not bool(out.valid) and int(out.result) == uj.RESULTS.unstable
     # Independent check of the flag: eigenvalues of A₀ for one flagged node.
     from _reference import a0_d_w
     bad = flippy(jnp.asarray(nodes[0]))
@@ -155,6 +158,7 @@ def test_bad_input():
         uj.propagate_uncertain(3, nodes, weights, plan, [1.0])
 
 
+@pytest.mark.slow
 def test_float32_runs_and_agrees():
     nodes, weights = uj.gauss_hermite(3, 3)
     ref = uj.propagate_uncertain(uj.towing_tank_estimated, nodes, weights, uj.paper_plan(),

@@ -1,5 +1,6 @@
 """Bad input gets a clear error naming the argument."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -69,4 +70,9 @@ def test_propagate_errors(tank, paper):
 
 def test_too_few_squarings_is_flagged(tank, paper):
     out = uj.propagate(tank, paper, [30.0], squarings=0)
-    assert not bool(out.valid)
+    assert not bool(out.valid) and int(out.result) == uj.RESULTS.too_few_squarings
+    assert np.all(np.isnan(np.asarray(out.cov)))
+    # The priority order: invalid input is reported before too few doublings.
+    both = jax.jit(lambda d: uj.propagate(tank, uj.Plan(paper.velocities, d), [30.0],
+                                          squarings=0))(paper.durations.at[0].set(np.nan))
+    assert int(both.result) == uj.RESULTS.invalid_input

@@ -2,13 +2,18 @@
 
 from ._library import ManeuverLibrary as ManeuverLibrary
 from ._lqr import design_gains as design_gains
+from ._moments import Moments as Moments
+from ._moments import RESULTS as RESULTS
 from ._montecarlo import Samples as Samples
 from ._montecarlo import simulate as simulate
+from ._obstacles import Circle as Circle
+from ._obstacles import Obstacle as Obstacle
 from ._obstacles import Polygon as Polygon
 from ._obstacles import Segment as Segment
 from ._plan import Plan as Plan
 from ._plan import paper_plan as paper_plan
-from ._propagate import Moments as Moments
+from ._plotting import plot_corridor as plot_corridor
+from ._plotting import plot_obstacles as plot_obstacles
 from ._propagate import propagate as propagate
 from ._quadrature import gauss_hermite as gauss_hermite
 from ._quadrature import monte_carlo as monte_carlo

@@ -68,9 +68,15 @@ def main(argv=None) -> int:
 
         if not args.no_plot:
             try:
-                from ._plotting import corridor_figure
+                import matplotlib
 
-                corridor_figure(out, times, args.png, obstacles=[wall])
+                matplotlib.use("Agg")  # a script: write the file, no window
+                import matplotlib.pyplot as plt
+
+                fig = uj.plot_corridor(out, times, obstacles=[wall],
+                                       title="Plan (48) with its 1σ corridor (cf. Fig. 2)")
+                fig.savefig(args.png, dpi=120)
+                plt.close(fig)
                 print(f"wrote {args.png}")
             except ImportError:
                 print("matplotlib is not installed: no figure (pip install 'uncertainty_jax[plot]')")

@@ -3,7 +3,7 @@
 Shape and dtype problems raise at construction or trace time. Value problems (NaN,
 negative durations, noise that is not PSD, ...) raise eagerly when the values are
 concrete; under a JAX transformation they cannot be inspected, and the propagator
-reports them through the ``valid`` flag of its result instead.
+reports them through the ``result`` code (``valid``) of its result instead.
 """
 
 from __future__ import annotations
@@ -77,22 +77,25 @@ def check_symmetric_psd(x, name: str, *, definite: bool = False) -> None:
         )
 
 
-def register_validated_pytree(cls, fields):
+def register_validated_pytree(cls, fields, meta=()):
     """Register a frozen dataclass whose ``__post_init__`` validates user input as a pytree.
 
-    Flattening yields ``fields`` as leaves. Unflattening bypasses ``__init__``: JAX
-    rebuilds containers from leaves it produced itself (tracers, placeholders, results of
-    a jitted function), which need no second validation.
+    Flattening yields ``fields`` as leaves and ``meta`` (hashable, static) as auxiliary
+    data. Unflattening bypasses ``__init__``: JAX rebuilds containers from leaves it
+    produced itself (tracers, placeholders, results of a jitted function), which need no
+    second validation.
     """
 
     def flatten(obj):
         children = tuple(getattr(obj, f) for f in fields)
         keys = tuple(jax.tree_util.GetAttrKey(f) for f in fields)
-        return tuple(zip(keys, children)), None
+        return tuple(zip(keys, children)), tuple(getattr(obj, f) for f in meta)
 
-    def unflatten(_, children):
+    def unflatten(aux, children):
         obj = object.__new__(cls)
         for name, value in zip(fields, children):
+            object.__setattr__(obj, name, value)
+        for name, value in zip(meta, aux):
             object.__setattr__(obj, name, value)
         return obj
 

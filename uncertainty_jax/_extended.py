@@ -38,6 +38,7 @@ import jax.numpy as jnp
 
 from ._dynamics import error_dynamics
 from ._linalg import congruence, mm, mv, pack_sym, unpack_sym
+from ._moments import RESULTS, result_code
 from ._nonlinear import local_drift, local_jacobian
 from ._plan import arc, compose, start_poses
 from ._transition import transition
@@ -45,6 +46,10 @@ from ._transition import transition
 #: Beyond this mean heading error the small-angle picture of a vehicle following its
 #: reference no longer holds (it is facing sideways); the moments are flagged invalid.
 MAX_HEADING_ERROR = 0.5 * jnp.pi
+
+#: Longest step (seconds) of the default internal grid; the error is second order in it
+#: (see above).
+MEAN_STEP = 0.1
 
 #: The linearisations that :func:`propagate` and :func:`pass_probability` accept.
 LINEARIZATIONS = ("mean", "reference")
@@ -159,7 +164,9 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings):
     (after its jump, if any), (E, 6) and (E, 21) packed; with the schedule."""
     a0, d, w = error_dynamics(vehicle, velocities)
     sched = grid_schedule(a0, w, velocities, durations, num_times, squarings)
-    ok = input_ok(velocities, durations) & sched.ok
+    checks = [(input_ok(velocities, durations), RESULTS.invalid_input),
+              (sched.ok, RESULTS.too_few_squarings)]
+    ok = checks[0][0] & checks[1][0]
     mean0 = jnp.where(ok, mean0, jnp.nan)
     cov0 = jnp.where(ok, cov0, jnp.nan)
 
@@ -190,7 +197,7 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings):
     _, (means, covs) = jax.lax.scan(pair, (mean0, cov0), xs)
     means = means.reshape((-1, 6))[:events]
     covs = covs.reshape((-1, covs.shape[-1]))[:events]
-    return sched, (a0, d, w), ok, mean0, cov0, means, covs
+    return sched, (a0, d, w), checks, mean0, cov0, means, covs
 
 
 def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarings):
@@ -200,16 +207,17 @@ def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarin
     ``num_times`` K (static), ``mean0`` (6,), ``cov0`` (6, 6), ``squarings`` (static,
     doublings for the half-spacing operators).
 
-    **Returns:** ``(mean (K, 6), cov (K, 6, 6), reference (K, 3), idx (K,), ok ())``;
+    **Returns:** ``(mean (K, 6), cov (K, 6, 6), reference (K, 3), idx (K,),
+    result ())``, ``result`` a :class:`RESULTS` code;
     ``idx`` is the maneuver of each time (left limits on boundaries, as in
     :func:`propagate`).
     """
-    sched, _, ok, mean0, cov0, means, covs = _run(vehicle, velocities, durations, num_times,
-                                                  mean0, cov0, squarings)
+    sched, _, checks, mean0, cov0, means, covs = _run(vehicle, velocities, durations,
+                                                      num_times, mean0, cov0, squarings)
     mean = jnp.concatenate([mean0[None], means[sched.place]])
     cov = jnp.concatenate([cov0[None], unpack_sym(covs[sched.place], 6)])
     reference = reference_at(velocities, durations, sched.out_idx, sched.grid)
-    return mean, cov, reference, sched.out_idx, ok & moments_ok(mean, cov)
+    return mean, cov, reference, sched.out_idx, result_code(*checks, *moment_checks(mean, cov))
 
 
 def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, squarings):
@@ -220,9 +228,9 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
     reached by one more, partial step from the last grid time or maneuver start before
     it, in its own maneuver (left limits on boundaries, as in :func:`propagate`).
 
-    **Returns:** ``(mean (K, 6), cov (K, 6, 6), reference (K, 3), ok ())``.
+    **Returns:** ``(mean (K, 6), cov (K, 6, 6), reference (K, 3), result ())``.
     """
-    sched, (a0, d, w), ok, mean0, cov0, means, covs = _run(
+    sched, (a0, d, w), checks, mean0, cov0, means, covs = _run(
         vehicle, velocities, durations, num_steps, mean0, cov0, squarings)
     num = durations.shape[0]
     ends = jnp.cumsum(durations)
@@ -251,9 +259,11 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
         vehicle, a0, d, velocities, tables, m_, j, f, h_))(m, idx, rows, h)
     cov = flow_cov(phi_h, b, q_h, cov)
     # The heading check covers the whole internal grid, not only the requested times.
-    ok = ok & jnp.all(ok_ops) & jnp.all(jnp.abs(means[:, 5]) < MAX_HEADING_ERROR)
+    finite, heading = moment_checks(new, cov)
+    heading = (heading[0] & jnp.all(jnp.abs(means[:, 5]) < MAX_HEADING_ERROR), heading[1])
     reference = reference_at(velocities, durations, idx, times)
-    return new, cov, reference, ok & moments_ok(new, cov)
+    return new, cov, reference, result_code(
+        *checks, (jnp.all(ok_ops), RESULTS.too_few_squarings), finite, heading)
 
 
 def input_ok(velocities, durations):
@@ -262,12 +272,13 @@ def input_ok(velocities, durations):
             & jnp.all(durations >= 0))
 
 
-def moments_ok(mean, cov):
-    """Finite moments, and a mean heading error within ±π/2 (see MAX_HEADING_ERROR)."""
+def moment_checks(mean, cov):
+    """``(ok, RESULTS member)`` pairs: finite moments, and a mean heading error within
+    ±π/2 (see MAX_HEADING_ERROR)."""
     heading_ok = jnp.all(jnp.abs(mean[..., 5]) < MAX_HEADING_ERROR)
     finite = jnp.all(jnp.isfinite(mean)) & jnp.all(jnp.isfinite(
         jnp.diagonal(cov, axis1=-2, axis2=-1)))
-    return heading_ok & finite
+    return (finite, RESULTS.nonfinite), (heading_ok, RESULTS.heading_out_of_range)
 
 
 def reference_at(velocities, durations, idx, times):

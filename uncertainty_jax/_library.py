@@ -23,7 +23,9 @@ from . import _checks
 from ._dynamics import error_dynamics
 from ._linalg import congruence, mv
 from ._plan import Plan, arc, compose
-from ._propagate import Moments, _host_squarings, propagate
+from ._batching import host_squarings
+from ._moments import RESULTS, Moments, result_code
+from ._propagate import propagate
 from ._transition import transition
 from ._vehicle import Vehicle
 
@@ -63,7 +65,7 @@ class ManeuverLibrary:
             raise ValueError("trim durations must be > 0")
         object.__setattr__(self, "velocities", vel)
         object.__setattr__(self, "durations", dur)
-        squarings = _host_squarings(self.vehicle, vel, dur, dur[:, None])[0]
+        squarings = host_squarings(self.vehicle, vel, dur, dur[:, None])[0]
         object.__setattr__(self, "_ops", _trim_operators(self.vehicle, vel, dur, squarings))
 
     @property
@@ -149,10 +151,13 @@ def _compose_final(ops, velocities, seq):
         init = (jnp.zeros((6,), dtype), jnp.zeros((6, 6), dtype), jnp.zeros((3,), dtype))
         # The last maneuver's jump is not applied: the end is the left limit.
         (mean, cov, pose), _ = jax.lax.scan(step, init, (s, jumps))
-        ok = jnp.all(ops["ok"][s])
-        return mean, cov, pose, ok
+        finite = jnp.all(jnp.isfinite(mean)) & jnp.all(jnp.isfinite(jnp.diagonal(cov)))
+        result = result_code((jnp.all(ops["ok"][s]), RESULTS.too_few_squarings),
+                             (finite, RESULTS.nonfinite))
+        return mean, cov, pose, result
 
-    mean, cov, pose, ok = jax.vmap(one)(flat)
+    mean, cov, pose, result = jax.vmap(one)(flat)
+    ok = result != RESULTS.too_few_squarings
     poison = lambda x: jnp.where(ok.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.nan)  # noqa
     shape = lambda x: poison(x).reshape(batch + (1,) + x.shape[1:])  # noqa: E731
-    return Moments(shape(mean), shape(cov), shape(pose), ok.reshape(batch))
+    return Moments(shape(mean), shape(cov), shape(pose), result.reshape(batch))

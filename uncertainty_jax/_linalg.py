@@ -1,10 +1,10 @@
 """Small dense linear algebra written for batches of tiny matrices.
 
 XLA's CPU backend lowers a batched ``dot_general`` of 6x6 matrices to one library call
-per matrix, which costs about half a microsecond each. Written as a broadcast multiply
-followed by a reduction, the same product fuses into one vectorised loop and runs about
-ten to twenty times faster (measured in ``benchmarks/``). Every product on the hot path
-therefore goes through :func:`mm` and :func:`mv`.
+per matrix. Written as a broadcast multiply followed by a reduction, the same product
+fuses into one vectorised loop over the batch, with no call per matrix (the measured
+difference is in ``benchmarks/README.md``). Every product on the hot path therefore goes
+through :func:`mm` and :func:`mv`.
 """
 
 from __future__ import annotations

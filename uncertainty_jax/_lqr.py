@@ -11,7 +11,7 @@ from ._linalg import solve_lyapunov
 
 # The matrix-sign iteration with determinant scaling converges quadratically once it
 # is in its basin. On the towing-tank Hamiltonians, with b̂ perturbed by up to ±66 %
-# (the Fig. 4 quadrature nodes), it reaches 1e-10 in at most 7 steps; 20 leave a wide
+# (the Fig. 4 quadrature nodes), it reaches 1e-10 in at most 7 steps; 16 leave a wide
 # margin, and a converged iterate is a fixed point, so extra steps are harmless.
 _SIGN_STEPS = 16
 # One Newton-Kleinman step (quadratic) polishes the sign-function solution: on 40 random

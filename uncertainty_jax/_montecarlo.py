@@ -69,9 +69,9 @@ def _schedule(durations, times, dt):
     return steps, maneuver, at
 
 
-@functools.partial(jax.jit, static_argnames=("num", "slots"))
+@functools.partial(jax.jit, static_argnames=("slots",))
 def _simulate_chunk(vehicle, velocities, pose0, starts, steps, maneuver, step_start, slot,
-                    key, initial, num, slots):
+                    keys, initial, slots):
     # A symmetric square root of W_ν: valid for any PSD noise, singular included.
     lam, vec = jnp.linalg.eigh(vehicle.noise)
     root = vec * jnp.sqrt(jnp.maximum(lam, 0.0))
@@ -101,7 +101,6 @@ def _simulate_chunk(vehicle, velocities, pose0, starts, steps, maneuver, step_st
         (_, buf), _ = jax.lax.scan(step, (x0, buf), (steps, maneuver, step_start, keys, slot))
         return buf
 
-    keys = jax.random.split(key, num)
     return jax.vmap(one, in_axes=(0, None))(keys, initial)
 
 
@@ -124,7 +123,8 @@ def simulate(vehicle: Vehicle, plan: Plan, times, key, num_samples: int, dt: flo
     - ``key``: a ``jax.random`` key; ``num_samples`` >= 1; ``dt`` > 0, at most the shortest
       maneuver of positive duration.
     - ``chunk_size``: samples per compiled batch, bounding memory (10⁵ samples run as
-      chunks).
+      chunks). Each path has its own key, split from ``key``: the paths do not depend on
+      the chunking.
 
     **Returns:** :class:`Samples` with ``local`` (S, K, 6) and ``pose`` (S, K, 3).
     """
@@ -163,16 +163,17 @@ def simulate(vehicle: Vehicle, plan: Plan, times, key, num_samples: int, dt: flo
             jnp.asarray(maneuver), jnp.asarray(step_start, dtype), jnp.asarray(slot))
     initial = jnp.concatenate([vel[0], jnp.zeros(3, dtype)])
     local, poses = [], []
-    keys = jax.random.split(key, -(-num_samples // chunk_size))
+    # One key per path, so that the paths do not depend on how they are chunked.
+    keys = jax.random.split(key, num_samples)
     # Reference at the output times (left limits on boundaries, as in propagate).
     ends = np.cumsum(dur)
     idx = np.minimum(np.searchsorted(ends, times, side="left"), len(dur) - 1)
     nu_r = vel[idx]
     pose_r = compose(pose0[idx], arc(vel[idx], jnp.asarray(times - starts[idx], dtype)))
     j_rt = jnp.swapaxes(rotation(pose_r[:, 2]), -1, -2)
-    for c, k in enumerate(keys):
-        num = min(chunk_size, num_samples - c * chunk_size)
-        xs = _simulate_chunk(*args, k, initial, num, int(distinct.size))[:, gather]
+    for lo in range(0, num_samples, chunk_size):
+        xs = _simulate_chunk(*args, keys[lo:lo + chunk_size], initial,
+                             int(distinct.size))[:, gather]
         nu_e = xs[..., :3] - nu_r
         eta_e = jnp.einsum("kij,skj->ski", j_rt, xs[..., 3:] - pose_r)
         local.append(jnp.concatenate([nu_e, eta_e], -1))

@@ -1,26 +1,53 @@
-"""Obstacles in the global plane, and the geometry that both the analytic risk and the
-Monte Carlo counting use.
+"""Obstacles in the global plane: the :class:`Obstacle` interface, the shipped shapes,
+and the geometry that both the analytic risk and the Monte Carlo counting use.
 
-Each obstacle is reduced to **edges** (directed segments ``a → a + L·u`` with unit
-normal ``n``) and a **region** (an intersection of half-planes ``nₖ·p <= cₖ``):
+An obstacle tells the rest of the library two things (:class:`Obstacle`):
 
-- a :class:`Polygon` has its edges with outward normals, and the polygon as its region;
-  a path touches it when it starts inside or crosses an edge inwards;
-- a :class:`Segment` is one edge that can be crossed from either side; its region, for
-  the per-time estimators, is the half-strip behind it as seen from the reference
-  (see :mod:`._risk`).
+- ``closed``: whether it is a **region** (a convex polygon: touching it, or starting
+  inside it, is a collision; paths are counted crossing its edges inwards) or a **wall**
+  (one segment, crossable from either side, with no inside);
+- ``boundary()``: its vertices, (V, 2) counter-clockwise for a region, the two ends
+  (2, 2) for a wall.
+
+From these, :func:`edges` gives the directed edges ``a → a + L·u`` with unit normals
+``n`` (outward for a region), which the estimators (``_crossings``, ``_estimators``), the
+Monte Carlo counting (:func:`polyline_hits`) and the plots use. A new shape implements
+``boundary`` and ``closed`` in this file and nothing else changes: :class:`Circle` is a
+region through its circumscribed regular polygon.
 """
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import functools
+import math
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
+
+
+class Obstacle(abc.ABC):
+    """What the estimators, the Monte Carlo and the plots need of an obstacle.
+
+    Subclasses are frozen dataclasses registered as pytrees (their array fields are the
+    leaves, so the risk is differentiable in them), and implement:
+
+    - ``closed`` (class attribute): True for a convex region, False for a wall;
+    - ``boundary()``: a region's vertices (V, 2), V >= 3, counter-clockwise and convex;
+      or a wall's two ends (2, 2). Built from the leaves with ``jax.numpy``, so that it
+      traces.
+    """
+
+    closed: ClassVar[bool]
+
+    @abc.abstractmethod
+    def boundary(self) -> jax.Array:
+        """The vertices (V, 2) of a region (CCW), or the two ends (2, 2) of a wall."""
 
 
 def _points(x, name, count):
@@ -31,13 +58,18 @@ def _points(x, name, count):
 
 @functools.partial(_checks.register_validated_pytree, fields=["start", "end"])
 @dataclasses.dataclass(frozen=True)
-class Segment:
+class Segment(Obstacle):
     """A wall: the closed segment from ``start`` to ``end`` (each (2,), global X, Y in
     metres). The vehicle is a point in configuration space, as in the paper; touching the
     segment from either side is a collision. A pytree (differentiable in its ends)."""
 
     start: jax.Array
     end: jax.Array
+    closed: ClassVar[bool] = False
+
+    def boundary(self) -> jax.Array:
+        """The two ends, (2, 2)."""
+        return jnp.stack([self.start, self.end])
 
     def __post_init__(self):
         if not all(_checks.is_arraylike(v) for v in (self.start, self.end)):
@@ -59,7 +91,7 @@ class Segment:
 
 @functools.partial(_checks.register_validated_pytree, fields=["vertices"])
 @dataclasses.dataclass(frozen=True)
-class Polygon:
+class Polygon(Obstacle):
     """A convex polygon, ``vertices`` (V, 2) with V >= 3, global X, Y in metres.
 
     Either orientation is accepted: a clockwise list is reversed to counter-clockwise at
@@ -69,6 +101,11 @@ class Polygon:
     """
 
     vertices: jax.Array
+    closed: ClassVar[bool] = True
+
+    def boundary(self) -> jax.Array:
+        """The vertices, (V, 2), counter-clockwise."""
+        return self.vertices
 
     def __post_init__(self):
         if not _checks.is_arraylike(self.vertices):
@@ -96,35 +133,84 @@ class Polygon:
         object.__setattr__(self, "vertices", v)
 
 
+@functools.partial(_checks.register_validated_pytree, fields=["center", "radius"],
+                   meta=["num_sides"])
+@dataclasses.dataclass(frozen=True)
+class Circle(Obstacle):
+    """A disc of ``radius`` (metres, > 0) about ``center`` (2,), global X, Y.
+
+    A region, represented by its circumscribed regular polygon of ``num_sides`` sides
+    (static, >= 3; default 32): that polygon contains the disc, so the risk is on the
+    safe side, by at most ``radius·(1/cos(π/num_sides) − 1)`` in distance (0.5 % of the
+    radius at 32 sides). A pytree, differentiable in ``center`` and ``radius``.
+    """
+
+    center: jax.Array
+    radius: jax.Array
+    num_sides: int = 32
+    closed: ClassVar[bool] = True
+
+    def boundary(self) -> jax.Array:
+        """The circumscribed polygon's vertices, (num_sides, 2), counter-clockwise."""
+        k = np.arange(self.num_sides)
+        angle = (2.0 * k + 1.0) * math.pi / self.num_sides
+        dtype = jnp.result_type(self.center, self.radius)
+        unit = jnp.asarray(np.stack([np.cos(angle), np.sin(angle)], -1), dtype)
+        reach = self.radius / math.cos(math.pi / self.num_sides)
+        return self.center + reach * unit
+
+    def __post_init__(self):
+        if isinstance(self.num_sides, bool) or not isinstance(self.num_sides,
+                                                               (int, np.integer)) \
+                or self.num_sides < 3:
+            raise ValueError(f"num_sides must be an int >= 3, got {self.num_sides!r}")
+        object.__setattr__(self, "num_sides", int(self.num_sides))
+        if not all(_checks.is_arraylike(v) for v in (self.center, self.radius)):
+            return
+        center = _checks.as_float_array(self.center, "center", (2,))
+        _checks.check_finite(center, "center")
+        radius = _checks.as_float_array(self.radius, "radius", ())
+        _checks.check_finite(radius, "radius")
+        if _checks.is_concrete(radius) and not float(radius) > 0:
+            raise ValueError(f"radius must be positive, got {float(radius)!r}")
+        object.__setattr__(self, "center", center)
+        object.__setattr__(self, "radius", radius)
+
+
 def edges(obstacle):
     """``(a, u, n, length)``, each (E, 2) or (E,): start, unit direction, unit normal and
-    length of every edge. Polygon normals point outwards (vertices are CCW); a segment's
-    normal is its left normal."""
-    if isinstance(obstacle, Segment):
-        a, b = obstacle.start[None], obstacle.end[None]
+    length of every edge. A region's normals point outwards (its vertices are CCW); a
+    wall's normal is its left normal."""
+    pts = obstacle.boundary()
+    if obstacle.closed:
+        a, b = pts, jnp.roll(pts, -1, axis=0)
     else:
-        a = obstacle.vertices
-        b = jnp.roll(a, -1, axis=0)
+        a, b = pts[:1], pts[1:]
     d = b - a
     length = jnp.sqrt(jnp.sum(d * d, axis=-1))
     u = d / length[:, None]
     n_left = jnp.stack([-u[:, 1], u[:, 0]], axis=-1)
-    n = n_left if isinstance(obstacle, Segment) else -n_left
+    n = -n_left if obstacle.closed else n_left
     return a, u, n, length
 
 
 def check_obstacles(obstacles):
-    """A non-empty list/tuple of Segment/Polygon (a single one is wrapped)."""
-    if isinstance(obstacles, (Segment, Polygon)):
+    """A non-empty list/tuple of :class:`Obstacle` (a single one is wrapped)."""
+    if isinstance(obstacles, Obstacle):
         obstacles = [obstacles]
     if not isinstance(obstacles, (list, tuple)) or not obstacles:
-        raise TypeError("obstacles must be a non-empty list of uncertainty_jax.Segment / "
-                        f"Polygon, got {obstacles!r}")
+        raise TypeError("obstacles must be a non-empty list of uncertainty_jax obstacles "
+                        f"(Segment, Polygon, Circle), got {obstacles!r}")
     for i, ob in enumerate(obstacles):
-        if not isinstance(ob, (Segment, Polygon)):
-            raise TypeError(f"obstacles[{i}] must be a Segment or a Polygon, got "
-                            f"{type(ob).__name__}")
+        if not isinstance(ob, Obstacle):
+            raise TypeError(f"obstacles[{i}] must be an uncertainty_jax.Obstacle (Segment, "
+                            f"Polygon, Circle), got {type(ob).__name__}")
     return list(obstacles)
+
+
+def cast_obstacles(obstacles, dtype):
+    """Every array leaf of every obstacle as ``dtype``."""
+    return [jax.tree.map(lambda x: jnp.asarray(x, dtype), ob) for ob in obstacles]
 
 
 def _cross2(a, b):
@@ -164,7 +250,7 @@ def _polyline_hits(points, obstacles):
         overlap = (jnp.maximum(s0, s1) >= 0) & (jnp.minimum(s0, s1) <= length)
         cross = jnp.where(collinear, overlap, proper)
         hit = hit | jnp.any(cross, axis=(-1, -2))
-        if isinstance(ob, Polygon):
+        if ob.closed:
             inside = jnp.all(jnp.sum((points[..., 0, None, :] - a) * n, -1) <= 0, -1)
             hit = hit | inside
     return hit

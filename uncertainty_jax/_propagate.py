@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax
@@ -11,82 +10,13 @@ import numpy as np
 
 from . import _checks
 from ._dynamics import error_dynamics
-from ._extended import check_linearization, moments_at
+from ._batching import flat, flat_inputs, grid_squarings, host_squarings, steps_for, time_mode
+from ._extended import MEAN_STEP, check_linearization, moments_at
 from ._linalg import congruence, mv, pack_sym, unpack_sym
+from ._moments import RESULTS, Moments, result_code
 from ._plan import Plan, arc, compose, start_poses
-from ._transition import DEFAULT_SQUARINGS, squarings_for, transition
+from ._transition import DEFAULT_SQUARINGS, transition
 from ._vehicle import Vehicle
-
-_MOMENT_FIELDS = ["mean", "cov", "reference", "valid"]
-#: Longest step (seconds) of the extended propagation's default internal grid; its error
-#: is second order in the step (3·10⁻⁴ of the cross-track std at 0.1 s on plan (48),
-#: against solve_ivp on the same ODEs).
-MEAN_STEP = 0.1
-
-
-@functools.partial(jax.tree_util.register_dataclass, data_fields=_MOMENT_FIELDS,
-                   meta_fields=[])
-@dataclasses.dataclass(frozen=True)
-class Moments:
-    """Error statistics at the requested times; a pytree.
-
-    **Fields** (``...`` is the broadcast batch shape, K the number of times):
-
-    - ``mean``: ``ē₀``, reference-local, (..., K, 6), ordered
-      ``[u_e, v_e, r_e, x_e, y_e, ψ_e]``; ``y_e`` (index 4) is the cross-track error.
-    - ``cov``: ``Σ₀``, (..., K, 6, 6).
-    - ``reference``: the exact reference pose ``η_r = [X, Y, ψ]``, (..., K, 3).
-    - ``valid``: (...) bool. False where the inputs were invalid in a way that could
-      only be seen at run time (under ``jit``), or where the static number of doublings
-      was too small; every field is NaN there. It is also False where the moments
-      overflowed (an unstable closed loop over a long plan); those entries hold the
-      overflowed values (inf or NaN). With ``linearization="mean"`` it is also False (and
-      every field NaN) where the mean heading error leaves ±π/2 anywhere on the internal
-      grid: the vehicle no longer follows its reference there.
-
-    **Derived** (computed on access, from ``mean``, ``cov`` and ``reference``):
-
-    - ``mean_global``: ``ē = J_r ē₀``, (..., K, 6) (23).
-    - ``cov_global``: ``Σ = J_r Σ₀ J_rᵀ``, (..., K, 6, 6) (24).
-    - ``cross_track_std``: ``sqrt(Σ₀[4, 4])``, (..., K).
-
-    The global-frame fields are not stored: one rotation of two rows and columns is
-    cheap, and storing a second (..., K, 6, 6) array would double the memory traffic of
-    :func:`propagate` (it is bound by memory with many output times).
-    """
-
-    mean: jax.Array
-    cov: jax.Array
-    reference: jax.Array
-    valid: jax.Array
-
-    @property
-    def mean_global(self) -> jax.Array:
-        """``ē = J_r ē₀`` (23), (..., K, 6)."""
-        return _rotate_position_block(self.mean, self.reference[..., 2], matrix=False)
-
-    @property
-    def cov_global(self) -> jax.Array:
-        """``Σ = J_r Σ₀ J_rᵀ`` (24), (..., K, 6, 6)."""
-        return _rotate_position_block(self.cov, self.reference[..., 2], matrix=True)
-
-    @property
-    def cross_track_std(self) -> jax.Array:
-        """Standard deviation of the cross-track error ``y_e``, (..., K)."""
-        return jnp.sqrt(jnp.maximum(self.cov[..., 4, 4], 0.0))
-
-
-def _rotate_position_block(x, psi, *, matrix: bool):
-    """Apply ``J_r = blockdiag(I₃, J(ψ))`` (23): only indices 3, 4 rotate."""
-    c, s = jnp.cos(psi), jnp.sin(psi)
-    if not matrix:
-        x3, x4 = x[..., 3], x[..., 4]
-        return x.at[..., 3].set(c * x3 - s * x4).at[..., 4].set(s * x3 + c * x4)
-    c, s = c[..., None], s[..., None]
-    r3, r4 = x[..., 3, :], x[..., 4, :]
-    x = x.at[..., 3, :].set(c * r3 - s * r4).at[..., 4, :].set(s * r3 + c * r4)
-    c3, c4 = x[..., :, 3], x[..., :, 4]
-    return x.at[..., :, 3].set(c * c3 - s * c4).at[..., :, 4].set(s * c3 + c * c4)
 
 
 def _take(table, idx):
@@ -101,7 +31,7 @@ def _take(table, idx):
     return jnp.sum(jnp.where(onehot, table, 0.0), axis=onehot.ndim - table.ndim)
 
 
-def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings, mode):
+def propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings, mode):
     """One plan: velocities (M, 3), durations (M,), times (K,); see :func:`propagate`.
 
     ``mode`` (static) says what the host knows of ``times``: ``"uniform"`` (increasing and
@@ -156,7 +86,8 @@ def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings
 
     # Invalid inputs poison the initial state, so that every output is NaN without a
     # pass over the (K, 6, 6) outputs.
-    ok = inputs_ok & jnp.all(ok_full) & jnp.all(ok_step)
+    ops_ok = jnp.all(ok_full) & jnp.all(ok_step)
+    ok = inputs_ok & ops_ok
     mean0 = jnp.where(ok, mean0, jnp.nan)
     cov0 = jnp.where(ok, cov0, jnp.nan)
 
@@ -213,61 +144,17 @@ def _propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings
     # diagonal and the mean suffice to detect overflow.
     finite = (jnp.all(jnp.isfinite(mean))
               & jnp.all(jnp.isfinite(jnp.diagonal(cov, axis1=-2, axis2=-1))))
-    return Moments(mean, cov, reference, ok & finite)
+    result = result_code((inputs_ok, RESULTS.invalid_input),
+                         (ops_ok, RESULTS.too_few_squarings), (finite, RESULTS.nonfinite))
+    return Moments(mean, cov, reference, result)
 
 
 @functools.partial(jax.jit, static_argnames=("squarings", "vehicle_batched", "mode"))
 def _propagate_flat(vehicle, velocities, durations, times, mean0, cov0, squarings,
                     vehicle_batched, mode="general"):
     in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, 0, None, None)
-    fn = jax.vmap(_propagate_one, in_axes=in_axes)
+    fn = jax.vmap(propagate_one, in_axes=in_axes)
     return fn(vehicle, velocities, durations, times, mean0, cov0, squarings, mode)
-
-
-def _is_uniform_grid(times) -> bool:
-    """Host check: every row of ``times`` is increasing and evenly spaced (K >= 3)."""
-    t = np.asarray(times, np.float64)
-    if t.shape[-1] < 3:
-        return False
-    gaps = np.diff(t, axis=-1)
-    spacing = (t[..., -1] - t[..., 0]) / (t.shape[-1] - 1)
-    if np.any(spacing <= 0):
-        return False
-    # Steps equal to a few ulps of the times: linspace and arange grids pass.
-    tol = 64 * np.finfo(np.asarray(times).dtype).eps * np.maximum(np.abs(t).max(-1), 1.0)
-    return bool(np.all(np.abs(gaps - spacing[..., None]) <= tol[..., None]))
-
-
-def _time_mode(times) -> str:
-    """What the host can tell of ``times``: "uniform", "sorted" or "general" (traced)."""
-    if times.shape[-1] == 1:
-        return "sorted"  # one time per plan, e.g. the final time, even under jit
-    if not _checks.is_concrete(times):
-        return "general"
-    if _is_uniform_grid(times):
-        return "uniform"
-    t = np.asarray(times)
-    return "sorted" if bool(np.all(np.diff(t, axis=-1) >= 0)) else "general"
-
-
-def _host_squarings(vehicle, velocities, durations, times):
-    """Doublings needed for the whole-maneuver and the between-times operators."""
-    k = np.asarray(vehicle.gains, np.float64)
-    b = np.asarray(vehicle.input_matrix, np.float64)
-    a = np.asarray(vehicle.damping, np.float64)
-    top = np.concatenate([a - b @ k[..., :, :3], -b @ k[..., :, 3:]], axis=-1)
-    # ‖A₀‖₁ <= largest column sum of the feedback rows + that of [I₃, S_νᵀ] (29).
-    vel = np.abs(np.asarray(velocities, np.float64))
-    speed = np.max(vel.sum(-1), initial=0.0)
-    bound = float(np.max(np.abs(top).sum(-2), initial=0.0)) + max(1.0, speed)
-    dur = np.asarray(durations, np.float64)
-    longest = float(np.max(dur, initial=0.0))
-    ts = np.sort(np.asarray(times, np.float64), axis=-1)
-    gap = np.concatenate([ts[..., :1], np.diff(ts, axis=-1)], axis=-1)
-    step = min(longest, float(np.max(gap, initial=0.0)))
-    # Round up to an even count so that similar batches share one compiled program.
-    even = lambda s: s + (s % 2)  # noqa: E731
-    return even(squarings_for(bound * longest)), even(squarings_for(bound * step))
 
 
 def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_cov=None,
@@ -367,27 +254,22 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
             )
     check_linearization(linearization)
     if linearization == "mean":
-        num_steps = _steps_for(plan, num_steps)
+        num_steps = steps_for(plan, num_steps, MEAN_STEP)
         if squarings is None:
-            leaves = (vehicle.damping, vehicle.input_matrix, vehicle.gains,
-                      plan.velocities, plan.durations)
-            squarings = DEFAULT_SQUARINGS
-            if _checks.is_concrete(*leaves):
-                step = np.asarray(plan.total_duration, np.float64)[..., None] / (num_steps - 1)
-                squarings = _host_squarings(vehicle, plan.velocities, plan.durations,
-                                            np.broadcast_to(step, step.shape[:-1] + (2,)))[1]
+            found = grid_squarings(vehicle, plan, num_steps)
+            squarings = DEFAULT_SQUARINGS if found is None else found[1]
         elif not (isinstance(squarings, int) and squarings >= 0):
             raise ValueError(f"squarings must be a non-negative int or None, got "
                              f"{squarings!r}")
         return _extended_batched(vehicle, plan.velocities, plan.durations, times, mean0,
                                  cov0, squarings=int(squarings), batch=batch,
                                  dtype=jnp.dtype(dtype), num_steps=num_steps)
-    mode = _time_mode(times)
+    mode = time_mode(times)
     if squarings is None:
         leaves = (vehicle.damping, vehicle.input_matrix, vehicle.gains, plan.velocities,
                   plan.durations, times)
         if _checks.is_concrete(*leaves):
-            squarings = _host_squarings(vehicle, plan.velocities, plan.durations, times)
+            squarings = host_squarings(vehicle, plan.velocities, plan.durations, times)
         else:
             squarings = (DEFAULT_SQUARINGS, DEFAULT_SQUARINGS)
     elif isinstance(squarings, int) and squarings >= 0:
@@ -400,55 +282,23 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
                               mode=mode)
 
 
-def _steps_for(plan, num_steps):
-    """The static size of the extended propagation's internal grid."""
-    if num_steps is None:
-        if not _checks.is_concrete(plan.durations):
-            return 301
-        longest = float(np.max(np.asarray(plan.total_duration, np.float64), initial=0.0))
-        return max(3, int(np.ceil(longest / MEAN_STEP)) + 1)
-    if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) \
-            or num_steps < 3:
-        raise ValueError(f"num_steps must be an int >= 3 or None, got {num_steps!r}")
-    return int(num_steps)
-
-
 @functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "num_steps"))
 def _extended_batched(vehicle, velocities, durations, times, mean0, cov0, *, squarings,
                       batch, dtype, num_steps):
     """:func:`_extended.moments_at` over the flattened batch, as one program."""
-    vehicle, vehicle_batched, vel, dur, mean0, cov0 = _flat_inputs(
+    vehicle, vehicle_batched, vel, dur, mean0, cov0 = flat_inputs(
         vehicle, velocities, durations, mean0, cov0, batch, dtype)
-    flat_times = _flat(times, times.shape[-1:], batch, dtype)
+    flat_times = flat(times, times.shape[-1:], batch, dtype)
     in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, 0)
-    mean, cov, reference, ok = jax.vmap(
+    mean, cov, reference, result = jax.vmap(
         lambda *a: moments_at(*a, num_steps, squarings), in_axes=in_axes)(
         vehicle, vel, dur, flat_times, mean0, cov0)
-    # Invalid runs are NaN throughout, as in the closed form.
+    # Invalid runs are NaN throughout.
+    ok = result == RESULTS.successful
     mean = jnp.where(ok[:, None, None], mean, jnp.nan)
     cov = jnp.where(ok[:, None, None, None], cov, jnp.nan)
-    out = Moments(mean, cov, jnp.where(ok[:, None, None], reference, jnp.nan), ok)
+    out = Moments(mean, cov, jnp.where(ok[:, None, None], reference, jnp.nan), result)
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), out)
-
-
-def _flat(x, tail, batch, dtype):
-    """``x`` as ``dtype``, broadcast to ``batch + tail`` and flattened to (size,) + tail."""
-    size = int(np.prod(batch, dtype=np.int64))
-    return jnp.broadcast_to(x.astype(dtype), batch + tail).reshape((size,) + tail)
-
-
-def _flat_inputs(vehicle, velocities, durations, mean0, cov0, batch, dtype):
-    """The plan-batch inputs broadcast to ``batch`` and flattened to one leading axis;
-    the vehicle only where it has batch axes of its own. Returns
-    ``(vehicle, vehicle_batched, velocities, durations, mean0, cov0)``."""
-    vehicle_batched = vehicle.damping.ndim > 2
-    if vehicle_batched:
-        vehicle = jax.tree_util.tree_map(lambda x: _flat(x, x.shape[-2:], batch, dtype),
-                                         vehicle)
-    m = velocities.shape[-2]
-    return (vehicle, vehicle_batched, _flat(velocities, (m, 3), batch, dtype),
-            _flat(durations, (m,), batch, dtype), _flat(mean0, (6,), batch, dtype),
-            _flat(cov0, (6, 6), batch, dtype))
 
 
 @functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "mode"))
@@ -456,8 +306,8 @@ def _propagate_batched(vehicle, velocities, durations, times, mean0, cov0, *, sq
                        batch, dtype, mode):
     """Broadcast everything to ``batch``, flatten it, run the vmapped core, unflatten.
     All inside one jit, so that a call costs one dispatch whatever the batch shape."""
-    vehicle, vehicle_batched, vel, dur, mean0, cov0 = _flat_inputs(
+    vehicle, vehicle_batched, vel, dur, mean0, cov0 = flat_inputs(
         vehicle, velocities, durations, mean0, cov0, batch, dtype)
-    out = _propagate_flat(vehicle, vel, dur, _flat(times, times.shape[-1:], batch, dtype),
+    out = _propagate_flat(vehicle, vel, dur, flat(times, times.shape[-1:], batch, dtype),
                           mean0, cov0, squarings, vehicle_batched, mode)
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), out)

@@ -124,12 +124,12 @@ def transition(a, d, w, tau, squarings: int, *, integral: bool = False):
         psi, g, q = state
         phi = eye + psi
         # Q is symmetrised once, after the loop: the skew part that rounding adds per
-        # doubling stays at the level of ε‖Q‖, and the separate transpose-and-add fusion
-        # per doubling cost about a tenth of the final-time time (measured side by side).
+        # doubling stays at the level of ε‖Q‖, and a transpose-and-add per doubling would
+        # be one more fusion in the loop.
         return 2.0 * psi + mm(psi, psi), g + apply(phi, g), q + mm(mm(phi, q), mt(phi))
 
     # Rematerialised under reverse-mode AD: the backward pass keeps only (Ψ, g, Q) per
-    # doubling and recomputes the products, which measures faster than storing them.
+    # doubling and recomputes its products instead of storing every intermediate.
     psi, g, q = jax.lax.fori_loop(0, squarings, jax.checkpoint(double), (psi, g, q))
     ok = norm1(a) * tau <= THETA * 2.0**squarings * (1 + 1e-6)
     return eye + psi, g, sym(q), ok

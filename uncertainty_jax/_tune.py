@@ -9,8 +9,8 @@ import numpy as np
 from . import _checks
 from ._obstacles import check_obstacles
 from ._plan import Plan, arc, compose, start_poses
-from ._propagate import _host_squarings
-from ._risk import _pass_batched
+from ._batching import host_squarings
+from ._risk import pass_batched
 from ._vehicle import Vehicle
 
 
@@ -88,7 +88,7 @@ def tune_plan(vehicle: Vehicle, plan: Plan, obstacles, goal, goal_tolerance: flo
     m = plan.num_maneuvers
     extreme = np.array([[speed_bounds[1], float(np.max(np.abs(np.asarray(sway)))),
                          max(abs(yaw_rate_bounds[0]), abs(yaw_rate_bounds[1]))]] * m)
-    squarings = _host_squarings(vehicle, extreme, np.full(m, duration_bounds[1]),
+    squarings = host_squarings(vehicle, extreme, np.full(m, duration_bounds[1]),
                                 np.array([duration_bounds[1] * m / (num_times - 1)] * 2))
     obstacles = [jax.tree.map(lambda x: jnp.asarray(x, dtype), ob) for ob in obstacles]
     log_allowed = float(np.log1p(-min_pass))
@@ -101,7 +101,7 @@ def tune_plan(vehicle: Vehicle, plan: Plan, obstacles, goal, goal_tolerance: flo
 
     def constraints(x):
         vel, dur = unpack(x)
-        log_fail = _pass_batched(vehicle, vel, dur, jnp.zeros(6, dtype),
+        log_fail = pass_batched(vehicle, vel, dur, jnp.zeros(6, dtype),
                                  jnp.zeros((6, 6), dtype), obstacles, squarings=squarings,
                                  batch=(), dtype=jnp.dtype(dtype), num_times=num_times,
                                  estimator="rice", log_failure=True)

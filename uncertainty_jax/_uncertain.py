@@ -13,19 +13,21 @@ import numpy as np
 from . import _checks
 from ._dynamics import error_dynamics
 from ._linalg import mm
-from ._propagate import _MOMENT_FIELDS, Moments, propagate
+from ._moments import MOMENT_FIELDS, RESULTS, Moments, first_failure
+from ._propagate import propagate
 from ._vehicle import Vehicle
 
 @functools.partial(jax.tree_util.register_dataclass,
-                   data_fields=_MOMENT_FIELDS + ["stable"], meta_fields=[])
+                   data_fields=MOMENT_FIELDS + ["stable"], meta_fields=[])
 @dataclasses.dataclass(frozen=True)
 class UncertainMoments(Moments):
     """Moments averaged over parameter nodes: the fields of :class:`Moments`, plus
     ``stable`` (N, ...): whether each node's closed loop is Hurwitz on every maneuver.
 
-    ``valid`` (...) is False where any node was invalid **or unstable**: an unstable
+    ``result`` (...) is the first failure over the nodes (see :class:`RESULTS`), and
+    ``RESULTS.unstable`` where every node is valid but some is not stable: an unstable
     node's variance grows without bound, so the aggregate is reported, never trusted
-    silently. The moments are still the full weighted aggregate.
+    silently (``valid`` is False). The moments are still the full weighted aggregate.
     """
 
     stable: jax.Array
@@ -141,7 +143,9 @@ def propagate_uncertain(make_vehicle, nodes, weights, plan, times, initial_mean=
     pad = (1,) * (len(batch) - len(plan.batch_shape))
     stable = jnp.broadcast_to(stable.reshape((num,) + pad + plan.batch_shape), (num,) + batch)
     mean, cov = _aggregate(weights, per_node.mean, per_node.cov)
-    valid = jnp.all(per_node.valid, axis=0) & jnp.all(stable, axis=0)
+    result = first_failure(per_node.result, axis=0)
+    result = jnp.where((result == RESULTS.successful) & ~jnp.all(stable, axis=0),
+                       jnp.int32(RESULTS.unstable), result)
     if _checks.is_concrete(stable):
         bad = np.nonzero(~np.asarray(stable).reshape(num, -1).all(-1))[0]
         if bad.size:
@@ -152,4 +156,4 @@ def propagate_uncertain(make_vehicle, nodes, weights, plan, times, initial_mean=
                 RuntimeWarning, stacklevel=2)
     # The reference does not depend on the vehicle, so the global-frame aggregate is the
     # rotation of the local one (J_r is the same at every node), derived on access.
-    return UncertainMoments(mean, cov, per_node.reference[0], valid, stable)
+    return UncertainMoments(mean, cov, per_node.reference[0], result, stable)

@@ -1,0 +1,110 @@
+"""How a batch reaches the compiled kernels: broadcasting and flattening the plan batch
+to one leading axis, and the static choices the host makes from concrete inputs (the
+number of doublings, what it knows of the output times, the internal grid size).
+
+Static choices are part of the compiled program's key, so they are rounded (even
+doubling counts) to let similar batches share one program.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _checks
+from ._transition import squarings_for
+
+
+def flat(x, tail, batch, dtype):
+    """``x`` as ``dtype``, broadcast to ``batch + tail`` and flattened to (size,) + tail."""
+    size = int(np.prod(batch, dtype=np.int64))
+    return jnp.broadcast_to(x.astype(dtype), batch + tail).reshape((size,) + tail)
+
+
+def flat_inputs(vehicle, velocities, durations, mean0, cov0, batch, dtype):
+    """The plan-batch inputs broadcast to ``batch`` and flattened to one leading axis;
+    the vehicle only where it has batch axes of its own. Returns
+    ``(vehicle, vehicle_batched, velocities, durations, mean0, cov0)``."""
+    vehicle_batched = vehicle.damping.ndim > 2
+    if vehicle_batched:
+        vehicle = jax.tree_util.tree_map(lambda x: flat(x, x.shape[-2:], batch, dtype),
+                                         vehicle)
+    m = velocities.shape[-2]
+    return (vehicle, vehicle_batched, flat(velocities, (m, 3), batch, dtype),
+            flat(durations, (m,), batch, dtype), flat(mean0, (6,), batch, dtype),
+            flat(cov0, (6, 6), batch, dtype))
+
+
+def host_squarings(vehicle, velocities, durations, times):
+    """Doublings needed for the whole-maneuver and the between-times operators, from a
+    bound on ``‖A₀‖₁`` and the longest maneuver and gap between times."""
+    k = np.asarray(vehicle.gains, np.float64)
+    b = np.asarray(vehicle.input_matrix, np.float64)
+    a = np.asarray(vehicle.damping, np.float64)
+    top = np.concatenate([a - b @ k[..., :, :3], -b @ k[..., :, 3:]], axis=-1)
+    # ‖A₀‖₁ <= largest column sum of the feedback rows + that of [I₃, S_νᵀ] (29).
+    vel = np.abs(np.asarray(velocities, np.float64))
+    speed = np.max(vel.sum(-1), initial=0.0)
+    bound = float(np.max(np.abs(top).sum(-2), initial=0.0)) + max(1.0, speed)
+    dur = np.asarray(durations, np.float64)
+    longest = float(np.max(dur, initial=0.0))
+    ts = np.sort(np.asarray(times, np.float64), axis=-1)
+    gap = np.concatenate([ts[..., :1], np.diff(ts, axis=-1)], axis=-1)
+    step = min(longest, float(np.max(gap, initial=0.0)))
+    # Round up to an even count so that similar batches share one compiled program.
+    even = lambda s: s + (s % 2)  # noqa: E731
+    return even(squarings_for(bound * longest)), even(squarings_for(bound * step))
+
+
+def grid_squarings(vehicle, plan, num_times):
+    """:func:`host_squarings` for the even grid ``linspace(0, T, num_times)`` of every
+    plan, or ``None`` where the values are traced."""
+    leaves = (vehicle.damping, vehicle.input_matrix, vehicle.gains, plan.velocities,
+              plan.durations)
+    if not _checks.is_concrete(*leaves):
+        return None
+    step = np.asarray(plan.total_duration, np.float64)[..., None] / (num_times - 1)
+    return host_squarings(vehicle, plan.velocities, plan.durations,
+                          np.broadcast_to(step, step.shape[:-1] + (2,)))
+
+
+def is_uniform_grid(times) -> bool:
+    """Host check: every row of ``times`` is increasing and evenly spaced (K >= 3)."""
+    t = np.asarray(times, np.float64)
+    if t.shape[-1] < 3:
+        return False
+    gaps = np.diff(t, axis=-1)
+    spacing = (t[..., -1] - t[..., 0]) / (t.shape[-1] - 1)
+    if np.any(spacing <= 0):
+        return False
+    # Steps equal to a few ulps of the times: linspace and arange grids pass.
+    tol = 64 * np.finfo(np.asarray(times).dtype).eps * np.maximum(np.abs(t).max(-1), 1.0)
+    return bool(np.all(np.abs(gaps - spacing[..., None]) <= tol[..., None]))
+
+
+def time_mode(times) -> str:
+    """What the host can tell of ``times``: "uniform", "sorted" or "general" (traced)."""
+    if times.shape[-1] == 1:
+        return "sorted"  # one time per plan, e.g. the final time, even under jit
+    if not _checks.is_concrete(times):
+        return "general"
+    if is_uniform_grid(times):
+        return "uniform"
+    t = np.asarray(times)
+    return "sorted" if bool(np.all(np.diff(t, axis=-1) >= 0)) else "general"
+
+
+def steps_for(plan, num_steps, longest_step):
+    """The static size of the extended propagation's internal grid: ``num_steps`` when
+    given (an int >= 3), else steps of at most ``longest_step`` seconds over the longest
+    plan when the durations are concrete, else 301."""
+    if num_steps is None:
+        if not _checks.is_concrete(plan.durations):
+            return 301
+        longest = float(np.max(np.asarray(plan.total_duration, np.float64), initial=0.0))
+        return max(3, int(np.ceil(longest / longest_step)) + 1)
+    if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) \
+            or num_steps < 3:
+        raise ValueError(f"num_steps must be an int >= 3 or None, got {num_steps!r}")
+    return int(num_steps)

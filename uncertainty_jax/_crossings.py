@@ -1,0 +1,294 @@
+"""The Gaussian position process of a plan, and its crossings of obstacle edges.
+
+The linearised model makes the vehicle's global position a Gaussian process
+``p(t) = r(t) + J(ψ_r) e_xy(t)`` (23), and, because the position rows of (25) carry no
+noise, it is mean-square differentiable with ``ṗ = J(ψ_r) R(ψ_e)(ν_r + ν_e)_xy`` (2),
+linearised about the reference,
+
+    ṗ ≈ J(ψ_r) [ν_r + ν_e + ψ_e (−v_r, u_r)]_xy                       (from (2), (29))
+
+or about the mean error (``linearization="mean"``, with the moments of ``_extended``),
+so at each time ``(p, ṗ)`` is jointly Gaussian, with mean and covariance linear in the
+moments ``ē₀, Σ₀`` (:func:`position_moments`). This module holds what the estimators
+(``_estimators``) compute from it, per time:
+
+- :func:`log_crossing_rate`: Rice's intensity of crossings of an edge within its span,
+  in a counted direction (S. O. Rice, *Mathematical analysis of random noise*, Bell Syst.
+  Tech. J. 23-24, 1944-45; H. Cramér & M. R. Leadbetter, *Stationary and Related
+  Stochastic Processes*, 1967, ch. 10, for the non-stationary form);
+- :func:`segment_first_crossings`: a wall's first touches, from a balance of the
+  untouched paths on either side of its line;
+- :func:`region_probability`, :func:`log_exit_bound`: the probability of being inside a
+  convex region, and a cheap bound on that of being outside;
+- :func:`segment_side`, :func:`wall_region`: the side a wall is seen from along the mean
+  path, and the square behind it that stands for its region.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.special import log_ndtr
+
+from ._linalg import mm, mt, mv
+from ._nonlinear import local_velocity
+from ._special import leggauss01, log_h, log_ndtr_diff, ndtr, ndtri_clipped
+
+TAU_NODES = 4      # Gauss-Legendre nodes over the edge span (in probability space)
+CHORD_NODES = 12   # Gauss-Legendre nodes per piece of a region's whitened extent
+CLIP = 36.0        # standard deviations at which far tails are clipped
+RESOLVED = 1e-6    # below this P(outside), the per-time estimators use the exit bound
+_TWO_PI = 2.0 * math.pi
+
+
+def position_moments(mean, cov, reference, nu_r, jitter, about_mean=False):
+    """Mean (K, 4) and covariance (K, 4, 4) of ``(p, ṗ)`` in the global frame.
+
+    The position ``p = r + J(ψ_r) e_xy`` is linear in the local error. The velocity
+    ``ṗ = J(ψ_r) R(ψ_e)(ν_r + ν_e)_xy`` is linearised: about the reference, ``e₀ = 0``
+    (the paper's model, ``ṗ ≈ J(ψ_r)[ν_r + ν_e + ψ_e (−v_r, u_r)]_xy``), or, with
+    ``about_mean``, about the mean error (the extended propagation).
+    """
+    c, s = jnp.cos(reference[:, 2]), jnp.sin(reference[:, 2])
+    rot = jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)  # (K, 2, 2)
+    zero = jnp.zeros_like(c)
+    one = jnp.ones_like(c)
+    u_r, v_r = nu_r[:, 0], nu_r[:, 1]
+    # Local selectors: position = e[3:5]; velocity = ν_e[:2] + ψ_e (−v_r, u_r).
+    sel_p = jnp.stack([jnp.stack([zero, zero, zero, one, zero, zero], -1),
+                       jnp.stack([zero, zero, zero, zero, one, zero], -1)], -2)
+    if about_mean:
+        vel = jax.vmap(local_velocity)(nu_r, mean)
+        sel_v = jax.vmap(jax.jacfwd(local_velocity, argnums=1))(nu_r, mean)
+    else:
+        vel = nu_r[:, :2]
+        sel_v = jnp.stack([jnp.stack([one, zero, zero, zero, zero, -v_r], -1),
+                           jnp.stack([zero, one, zero, zero, zero, u_r], -1)], -2)
+    # Products as fused broadcast-reduces (``_linalg``): a batched ``@`` of these tiny
+    # matrices is one library call per matrix on XLA's CPU backend.
+    h = jnp.concatenate([mm(rot, sel_p), mm(rot, sel_v)], axis=-2)  # (K, 4, 6)
+    if about_mean:
+        m = jnp.concatenate([reference[:, :2] + mv(h[:, :2], mean), mv(rot, vel)], -1)
+    else:
+        m = jnp.concatenate([reference[:, :2], mv(rot, vel)], -1) + mv(h, mean)
+    p = mm(mm(h, cov), mt(h))
+    p = 0.5 * (p + jnp.swapaxes(p, -1, -2)) + jitter * jnp.eye(4, dtype=p.dtype)
+    return m, p
+
+
+def log_crossing_rate(m, p, a, u, n, length, kappa):
+    """log of the Rice intensity of crossings of one edge, per time: (K,).
+
+    ``m`` (K, 4), ``p`` (K, 4, 4): moments of ``(p, ṗ)``; the edge: start ``a`` (2,),
+    direction ``u`` and normal ``n`` ((2,) or per time (K, 2)), ``length``; ``kappa``
+    (K,) = ±1, the counted sign of ``ṡ = n·ṗ``; or (K, D), several directions at once,
+    sharing the conditioning and the nodes, for a result (K, D).
+    """
+    u, n = jnp.broadcast_to(u, m[:, :2].shape), jnp.broadcast_to(n, m[:, :2].shape)
+    zeros = jnp.zeros_like(n)
+    rows = jnp.stack([jnp.concatenate([n, zeros], -1), jnp.concatenate([u, zeros], -1),
+                      jnp.concatenate([zeros, n], -1)], -2)  # (K, 3, 4): s, τ, ṡ
+    offset = jnp.stack([jnp.sum(n * a, -1), jnp.sum(u * a, -1), jnp.zeros_like(n[:, 0])], -1)
+    mu = mv(rows, m) - offset
+    c = mm(mm(rows, p), mt(rows))  # (K, 3, 3)
+    vs = c[:, 0, 0]
+    log_density = -0.5 * mu[:, 0] ** 2 / vs - 0.5 * jnp.log(_TWO_PI * vs)
+    # Condition (τ, ṡ) on s = 0.
+    gain = c[:, 1:, 0] / vs[:, None]
+    m2 = mu[:, 1:] - gain * mu[:, :1]
+    c2 = c[:, 1:, 1:] - gain[:, :, None] * c[:, None, 0, 1:]
+    tiny = jnp.finfo(m.dtype).tiny
+    vt = jnp.maximum(c2[:, 0, 0], tiny)
+    st = jnp.sqrt(vt)
+    lo_z, hi_z = -m2[:, 0] / st, (length - m2[:, 0]) / st
+    log_mass = log_ndtr_diff(lo_z, hi_z)
+    # Nodes spread by probability over the part of the span the point can reach.
+    flip = lo_z + hi_z > 0
+    lo, hi = jnp.where(flip, -hi_z, lo_z), jnp.where(flip, -lo_z, hi_z)
+    lo, hi = jnp.clip(lo, -CLIP, CLIP), jnp.clip(hi, -CLIP, CLIP)
+    x, w = leggauss01(TAU_NODES, m.dtype)
+    plo, phi = ndtr(lo), ndtr(hi)
+    zeta = ndtri_clipped(plo[:, None] + (phi - plo)[:, None] * x)
+    zeta = jnp.where(flip[:, None], -zeta, zeta)
+    # ṡ | (s = 0, τ): Gaussian, linear in ζ = (τ − m_τ)/σ_τ.
+    md = m2[:, 1:] + (c2[:, 0, 1] / st)[:, None] * zeta
+    vd = jnp.maximum(c2[:, 1, 1] - c2[:, 0, 1] ** 2 / vt, tiny)
+    sd = jnp.sqrt(vd)[:, None]
+    if kappa.ndim == 2:
+        md, sd = md[:, None, :], sd[:, None, :]
+        log_density, log_mass = log_density[:, None], log_mass[:, None]
+    log_e = jnp.log(sd) + log_h(kappa[..., None] * md / sd)
+    log_avg = jax.scipy.special.logsumexp(log_e + jnp.log(w), axis=-1)
+    return log_density + log_mass + log_avg
+
+
+def region_probability(m, p, vertices):
+    """P(p ∈ convex polygon) for p ~ N(m, P), and log P(p ∉ polygon): (K,) each.
+    ``vertices`` (K, V, 2), CCW.
+
+    Exact up to quadrature: in whitened coordinates ``z = L⁻¹(p − m)`` the polygon is
+    still convex and CCW, its vertical chords are Φ-differences, and the integral over
+    ``z₁`` is split at the vertices so that each piece is smooth (Gauss-Legendre).
+    """
+    l11 = jnp.sqrt(p[:, 0, 0])
+    l21 = p[:, 1, 0] / l11
+    l22 = jnp.sqrt(jnp.maximum(p[:, 1, 1] - l21**2, jnp.finfo(m.dtype).tiny))
+    d = vertices - m[:, None, :]
+    z1 = d[..., 0] / l11[:, None]
+    z2 = (d[..., 1] - l21[:, None] * z1) / l22[:, None]
+    e1 = jnp.roll(z1, -1, axis=-1) - z1
+    e2 = jnp.roll(z2, -1, axis=-1) - z2
+    # Integrate over u = Φ(z₁), split at the vertices: exact for a constant chord.
+    brk = ndtr(jnp.sort(z1, axis=-1))
+    x, w = leggauss01(CHORD_NODES, m.dtype)
+    width = brk[:, 1:] - brk[:, :-1]  # (K, V-1)
+    t = ndtri_clipped(brk[:, :-1, None] + width[..., None] * x)  # (K, V-1, n) nodes in z₁
+    # Edge k, CCW: inside is cross(e, z − v) >= 0, i.e. e1 (z₂ − v₂) >= e2 (z₁ − v₁).
+    scale = jnp.maximum(jnp.abs(e1), jnp.abs(e2))
+    steep = jnp.abs(e1) <= 1e-9 * scale  # vertical in z: bounds z₁ only (in the extent)
+    safe = jnp.where(steep, 1.0, e1)
+    line = z2[:, None, None, :] + (e2 / safe)[:, None, None, :] * (
+        t[..., None] - z1[:, None, None, :])
+    big = jnp.asarray(1e30, m.dtype)
+    is_lower = ((e1 > 0) & ~steep)[:, None, None, :]
+    is_upper = ((e1 < 0) & ~steep)[:, None, None, :]
+    lower = jnp.max(jnp.where(is_lower, line, -big), axis=-1)
+    upper = jnp.min(jnp.where(is_upper, line, big), axis=-1)
+    chord = jnp.maximum(ndtr(upper) - ndtr(lower), 0.0)
+    q = jnp.minimum(jnp.sum(width * jnp.sum(w * chord, axis=-1), axis=-1), 1.0)
+    # log P(outside). Where the quadrature resolves it, log(1 − q); deep inside, the
+    # exit bound (tight there), so that the gradient still points out of the region.
+    resolved = q < 1.0 - RESOLVED
+    log_out = jnp.where(resolved, jnp.log1p(-jnp.where(resolved, q, 0.0)),
+                        log_exit_bound(m, p, vertices))
+    return q, jnp.minimum(log_out, 0.0)
+
+
+def log_exit_bound(m, p, vertices):
+    """log Σₖ P(p beyond edge k's line) >= log P(p ∉ polygon): an upper bound (Boole),
+    tight deep inside. Cheap: one ``log Φ`` per edge. (K,)"""
+    edge = jnp.roll(vertices, -1, axis=-2) - vertices
+    normal = jnp.stack([edge[..., 1], -edge[..., 0]], -1)  # outward for CCW
+    normal = normal / jnp.linalg.norm(normal, axis=-1, keepdims=True)
+    sigma = jnp.sqrt(jnp.sum(mv(p[:, None], normal) * normal, -1))
+    depth = jnp.sum(normal * (vertices - m[:, None, :]), -1) / sigma
+    return jax.scipy.special.logsumexp(log_ndtr(-depth), axis=-1)
+
+
+FREE, PENDING, LOCKED = 0, 1, 2  # segment_side modes
+
+
+def segment_side(m, p, a, u, n, length):
+    """The side of a segment that crossings are counted *away* from (+1: the normal's
+    side), and where the mean path has hit it; per time, not differentiated.
+
+    A state machine along the mean path ``μ_s`` (signed distance to the line):
+
+    - free: the side is the mean's side;
+    - when the mean crosses the line outside the span (around an end), the old side is
+      kept until the mean is clearly (3σ) on the new side, so that the paths sweeping
+      past the end are counted in the sweep's direction (pending);
+    - when it crosses inside the span the mean path hits the segment: the old side is
+      kept, and the segment's region counts for the worst-instant cap (locked), until
+      the mean comes back.
+    """
+    rel = m[:, :2] - a
+    s = jnp.sum(rel * n, -1)
+    tau = jnp.sum(rel * u, -1)
+    sigma = jnp.sqrt(jnp.sum(mv(p[:, :2, :2], n) * n, -1))
+    clear = jnp.abs(s) >= 3.0 * sigma
+    sign = jnp.where(s >= 0, 1.0, -1.0)
+    outside = (tau < 0) | (tau > length)
+
+    def step(carry, x):
+        side, mode, prev = carry
+        sign_k, clear_k, outside_k = x
+        crossed = sign_k != prev
+        away = crossed & (sign_k != side)
+        back = sign_k == side
+        new_mode = jnp.where(away, jnp.where(outside_k, PENDING, LOCKED), mode)
+        new_mode = jnp.where((mode != FREE) & back, FREE, new_mode)
+        settle = (new_mode == PENDING) & clear_k & (sign_k != side)
+        new_mode = jnp.where(settle, FREE, new_mode)
+        new_side = jnp.where(new_mode == FREE, sign_k, side)
+        return (new_side, new_mode, sign_k), (new_side, new_mode)
+
+    init = (sign[0], jnp.asarray(FREE), sign[0])
+    _, (side, mode) = jax.lax.scan(step, init, (sign, clear, outside))
+    return jax.lax.stop_gradient(side.astype(m.dtype)), mode
+
+
+def segment_first_crossings(m, p, a, u, n, length, weights):
+    """log of the per-time rate of first touches of a wall, by a balance of the paths
+    that have touched nothing on either side of its line (per time, (K,)).
+
+    ``U±`` (untouched, on the ± side) change by the crossings of the line: through the
+    wall (a touch: removed) or around its ends (a change of side). Of the paths that
+    cross at a time, the untouched share is taken as ``U±/S±`` with ``S± = P(s ≷ 0)``
+    (mixing within a side). Returns ``log(first touches_k / w_k)``.
+    """
+    k = m.shape[0]
+    dtype = m.dtype
+    reach = 1e6 * (length + 1.0)
+    # The wall, and the line before and after it; both directions at once.
+    starts = jnp.stack([a, a - reach * u, a + length * u])
+    lengths = jnp.stack([length, reach, reach])
+    kappas = jnp.broadcast_to(jnp.asarray([1.0, -1.0], dtype), (3, k, 2))
+    rates = edge_rates(m, p, starts, jnp.broadcast_to(u, (3, k, 2)),
+                        jnp.broadcast_to(n, (3, k, 2)), lengths, kappas)  # (3, K, 2)
+    rates = jnp.moveaxis(rates, -1, 1).reshape(6, k)  # span ±, before ±, after ±
+    h = jnp.exp(rates + jnp.log(weights))
+    span_up, span_down = h[0], h[1]        # − → + and + → − through the wall
+    out_up, out_down = h[2] + h[4], h[3] + h[5]
+    s_mean = jnp.sum((m[:, :2] - a) * n, -1)
+    sigma = jnp.sqrt(jnp.sum(mv(p[:, :2, :2], n) * n, -1))
+    s_plus, s_minus = ndtr(s_mean / sigma), ndtr(-s_mean / sigma)
+    tiny = jnp.finfo(dtype).tiny
+
+    def share(untouched, side):
+        # U/S, 1 where the side is (all but) empty. The double where, and a threshold
+        # whose square is still a normal number, keep the derivative −U/S² finite.
+        empty = side < 1e3 * jnp.sqrt(tiny)
+        return jnp.where(empty, 1.0, jnp.clip(untouched / jnp.where(empty, 1.0, side),
+                                              0.0, 1.0))
+
+    def step(carry, x):
+        u_plus, u_minus = carry
+        sp, sm, up, dn, oup, odn = x
+        r_plus, r_minus = share(u_plus, sp), share(u_minus, sm)
+        u_plus = jnp.maximum(u_plus - r_plus * (dn + odn) + r_minus * oup, 0.0)
+        u_minus = jnp.maximum(u_minus - r_minus * (up + oup) + r_plus * odn, 0.0)
+        return (u_plus, u_minus), (r_plus, r_minus)
+
+    init = (s_plus[0], s_minus[0])
+    _, (r_plus, r_minus) = jax.lax.scan(step, init, (s_plus, s_minus, span_up, span_down,
+                                                     out_up, out_down))
+    # In log space, so that a far wall's tiny rates stay exact (log_failure).
+    log_r_plus = jnp.log(jnp.maximum(r_plus, tiny))
+    log_r_minus = jnp.log(jnp.maximum(r_minus, tiny))
+    return jnp.logaddexp(log_r_plus + rates[1], log_r_minus + rates[0])
+
+
+def edge_rates(m, p, a, u, n, length, kappa):
+    """:func:`log_crossing_rate` of several edges (leading axis), as one vmapped
+    program: (E, K)."""
+    return jax.vmap(log_crossing_rate, in_axes=(None, None, 0, 0, 0, 0, 0))(
+        m, p, a, u, n, length, kappa)
+
+
+
+
+def wall_region(m, p, a, u, n, length):
+    """The region that stands for a wall in the per-time estimators and the worst-instant
+    cap: the square behind it (side = its length) as seen from the side
+    :func:`segment_side` follows, (K, 4, 2) CCW; with that function's modes (K,)."""
+    side, mode = segment_side(m, p, a, u, n, length)
+    back = -side[:, None] * length * n
+    end = a + length * u
+    corners = [jnp.broadcast_to(a, back.shape), a + back, end + back,
+               jnp.broadcast_to(end, back.shape)]
+    plus = jnp.stack(corners, -2)
+    minus = jnp.stack([corners[0], corners[3], corners[2], corners[1]], -2)
+    return jnp.where((side > 0)[:, None, None], plus, minus), mode  # CCW either way
