@@ -58,3 +58,18 @@ def test_bad_input(tank, library):
         uj.ManeuverLibrary(tank, np.zeros((2, 3)), np.array([1.0, 0.0]))
     with pytest.raises(ValueError, match="num_maneuvers"):
         library.enumerate(0)
+
+
+def test_top_k_seeds_the_tuner(tank):
+    trims = np.array([[0.3, 0.0, r] for r in (-0.2, 0.0, 0.2)])
+    library = uj.ManeuverLibrary(tank, trims, np.full(3, 4.0))
+    seqs = library.enumerate(2)
+    scores = np.array([0.1, 0.9, np.nan, 0.5, 0.9, 0.2, 0.0, 0.7, 0.3])
+    starts, idx = library.top_k(seqs, scores, 3)
+    np.testing.assert_array_equal(idx, [1, 4, 7])  # ties: the earlier first; NaN last
+    assert starts.batch_shape == (3,)
+    np.testing.assert_array_equal(starts.velocities, trims[seqs[idx]])
+    with pytest.raises(ValueError, match=r"k must be an int in \[1, 9\]"):
+        library.top_k(seqs, scores, 10)
+    with pytest.raises(ValueError, match="scores must have shape"):
+        library.top_k(seqs, scores[:-1], 2)

@@ -1,39 +1,107 @@
-"""tune_plan: from an infeasible start to a feasible, shorter plan."""
+"""tune_plan / tune_plans: a converged local optimum, constraints re-checked with the
+public functions, and every start of a batch tuned; bad and infeasible input."""
 
 import numpy as np
 import pytest
 
 import uncertainty_jax as uj
 
+WALL = uj.Segment([4.455, 0.0], [4.455, 2.5])
+GOAL = np.array([1.315, 3.957])  # where plan (48) ends
+
+
+def _end(tank, plan):
+    return np.asarray(uj.propagate(tank, plan, plan.total_duration[None]).reference[0])
+
 
 @pytest.mark.slow
-def test_tunes_the_paper_plan_past_a_wall(tank, paper):
-    wall = uj.Segment([4.455, 0.0], [4.455, 2.5])
-    goal = np.array([1.315, 3.957])  # where plan (48) ends
-    p0 = float(uj.pass_probability(tank, paper, [wall]))
+def test_tunes_the_paper_plan_to_a_local_optimum(tank, paper):
+    p0 = float(uj.pass_probability(tank, paper, [WALL]))
     assert 0.75 < p0 < 0.9  # infeasible start for min_pass = 0.95
-    tuned, info = uj.tune_plan(tank, paper, [wall], goal, 0.2, 0.95, steps=150)
-    assert info["feasible"]
-    # Constraints hold on the result, checked independently of the optimiser's history.
-    assert float(uj.pass_probability(tank, tuned, [wall])) >= 0.95
-    end = uj.propagate(tank, tuned, tuned.total_duration[None]).reference[0, :2]
-    assert np.linalg.norm(np.asarray(end) - goal) <= 0.2 + 1e-9
+    tuned, info = uj.tune_plan(tank, paper, [WALL], GOAL, 0.2, 0.95)
+    assert info["feasible"] and info["converged"] and info["kkt_residual"] < 1e-4
+    # Constraints hold on the result, checked independently of the optimiser.
+    assert float(uj.pass_probability(tank, tuned, [WALL])) >= 0.95 - 1e-3
+    dist = np.linalg.norm(_end(tank, tuned)[:2] - GOAL)
+    assert dist <= 0.2 * (1 + 1e-3)
+    # The goal constraint is active at the optimum: it sits on its bound.
+    assert dist == pytest.approx(0.2, abs=1e-4)
     vel, dur = np.asarray(tuned.velocities), np.asarray(tuned.durations)
     assert np.all((vel[:, 0] >= 0.05) & (vel[:, 0] <= 0.5))
     assert np.all(np.abs(vel[:, 2]) <= 0.4) and np.all((dur >= 0.5) & (dur <= 30))
-    # The objective improved, and the history is recorded.
-    assert float(tuned.total_duration) < 30.0 - 1.0
-    assert info["objective"].shape == info["p_pass"].shape == (150,)
-    assert info["p_pass"][0] < 0.95 and info["objective"][0] == pytest.approx(30.0)
+    assert info["objective"] == pytest.approx(float(tuned.total_duration))
+    assert float(tuned.total_duration) < 0.5 * 30.0
+    # Local optimality, checked by another method: scipy's trust-constr started at the
+    # result on the same problem written with the public functions finds nothing better.
+    import jax
+    import jax.numpy as jnp
+    from scipy.optimize import NonlinearConstraint, minimize
+
+    sway = paper.velocities[:, 1]
+
+    def constraints(x):
+        x = x.reshape(3, 3)
+        plan = uj.Plan(jnp.stack([x[:, 0], sway, x[:, 1]], -1), x[:, 2])
+        lf = uj.pass_probability(tank, plan, [WALL], num_times=151, log_failure=True)
+        end = uj.propagate(tank, plan, plan.total_duration[None]).reference[0, :2]
+        return jnp.stack([lf - np.log1p(-0.95), jnp.sum((end - GOAL) ** 2) - 0.04])
+
+    x0 = np.stack([vel[:, 0], vel[:, 2], dur], -1).ravel()
+    res = minimize(lambda x: x.reshape(3, 3)[:, 2].sum(), x0, method="trust-constr",
+                   jac=lambda x: np.tile([0.0, 0.0, 1.0], 3),
+                   bounds=[(0.05, 0.5), (-0.4, 0.4), (0.5, 30.0)] * 3,
+                   constraints=[NonlinearConstraint(
+                       jax.jit(constraints), -np.inf, 0.0,
+                       jac=jax.jit(jax.jacrev(constraints)))],
+                   options={"maxiter": 100})
+    assert res.x.reshape(3, 3)[:, 2].sum() >= float(tuned.total_duration) * (1 - 2e-3)
+
+
+@pytest.mark.slow
+def test_many_starts_in_one_call_and_an_infeasible_goal(tank, paper):
+    vel = np.asarray(paper.velocities)
+    starts = uj.Plan(np.stack([vel, vel * np.array([1.1, 1.0, 0.9])]),
+                     np.stack([np.asarray(paper.durations), np.asarray(paper.durations) * 0.8]))
+    tuned, info = uj.tune_plans(tank, starts, [WALL], GOAL, 0.2, 0.95, steps=60)
+    assert tuned.batch_shape == (2,) and info["objective"].shape == (2,)
+    assert len(info["history"]) == 2 and info["best"] in (0, 1)
+    best = info["best"]
+    assert info["feasible"][best]
+    assert info["objective"][best] == min(o for o, f in zip(info["objective"],
+                                                            info["feasible"]) if f)
+    one, one_info = uj.tune_plan(tank, paper, [WALL], GOAL, 0.2, 0.95, steps=60)
+    np.testing.assert_allclose(one.durations, tuned.durations[0], rtol=1e-9)
+    # 45 m away at most 0.5 m/s for 3 x 30 s: unreachable. The least-violating plan comes
+    # back, flagged, finite, within its bounds; nothing raises.
+    far, far_info = uj.tune_plan(tank, paper, [WALL], [60.0, 0.0], 0.2, 0.95, steps=40)
+    assert not far_info["feasible"] and not far_info["converged"]
+    assert far_info["violation"] > 0 and np.isfinite(far_info["objective"])
+    assert np.all(np.isfinite(np.asarray(far.durations)))
+    assert np.all(np.asarray(far.velocities)[:, 0] <= 0.5 + 1e-12)
 
 
 def test_bad_input(tank, paper):
-    wall = uj.Segment([4.455, 0.0], [4.455, 2.5])
     with pytest.raises(ValueError, match="min_pass"):
-        uj.tune_plan(tank, paper, [wall], [1.0, 4.0], 0.2, 1.0)
+        uj.tune_plan(tank, paper, [WALL], [1.0, 4.0], 0.2, 1.0)
     with pytest.raises(ValueError, match="min_pass"):
-        uj.tune_plan(tank, paper, [wall], [1.0, 4.0], 0.2, 0.0)
+        uj.tune_plan(tank, paper, [WALL], [1.0, 4.0], 0.2, 0.0)
     with pytest.raises(ValueError, match="goal must have shape"):
-        uj.tune_plan(tank, paper, [wall], [1.0, 4.0, 0.0], 0.2, 0.9)
+        uj.tune_plan(tank, paper, [WALL], [1.0, 4.0, 0.0], 0.2, 0.9)
     with pytest.raises(ValueError, match="goal_tolerance"):
-        uj.tune_plan(tank, paper, [wall], [1.0, 4.0], -1.0, 0.9)
+        uj.tune_plan(tank, paper, [WALL], [1.0, 4.0], -1.0, 0.9)
+    with pytest.raises(ValueError, match="speed_bounds must be"):
+        uj.tune_plan(tank, paper, [WALL], [1.0, 4.0], 0.2, 0.9, speed_bounds=())
+    with pytest.raises(ValueError, match="yaw_rate_bounds must be"):
+        uj.tune_plan(tank, paper, [WALL], [1.0, 4.0], 0.2, 0.9, yaw_rate_bounds=(0.3, 0.3))
+    with pytest.raises(ValueError, match="duration_bounds must be positive"):
+        uj.tune_plan(tank, paper, [WALL], [1.0, 4.0], 0.2, 0.9, duration_bounds=(0.0, 5.0))
+    with pytest.raises(ValueError, match="heading_tolerance"):
+        uj.tune_plan(tank, paper, [WALL], [1.0, 4.0], 0.2, 0.9, goal_heading=1.0,
+                     heading_tolerance=0.0)
+    with pytest.raises(ValueError, match="steps"):
+        uj.tune_plan(tank, paper, [WALL], [1.0, 4.0], 0.2, 0.9, steps=0)
+    with pytest.raises(TypeError, match="plans must be"):
+        uj.tune_plans(tank, paper, [WALL], [1.0, 4.0], 0.2, 0.9)
+    with pytest.raises(TypeError, match="plan must be one"):
+        uj.tune_plan(tank, uj.Plan(paper.velocities[None], paper.durations[None]), [WALL],
+                     [1.0, 4.0], 0.2, 0.9)

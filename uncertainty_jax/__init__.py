@@ -23,6 +23,7 @@ from ._quadrature import unscented as unscented
 from ._risk import pass_probability as pass_probability
 from ._risk import pass_probability_from_moments as pass_probability_from_moments
 from ._tune import tune_plan as tune_plan
+from ._tune import tune_plans as tune_plans
 from ._uncertain import UncertainMoments as UncertainMoments
 from ._uncertain import propagate_uncertain as propagate_uncertain
 from ._vehicle import Vehicle as Vehicle

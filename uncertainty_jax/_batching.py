@@ -108,3 +108,13 @@ def steps_for(plan, num_steps, longest_step):
             or num_steps < 3:
         raise ValueError(f"num_steps must be an int >= 3 or None, got {num_steps!r}")
     return int(num_steps)
+
+
+def with_progress(items, show, **kwargs):
+    """``items`` with a tqdm bar over the host loop when ``show``. tqdm is imported only
+    then: in a notebook without ipywidgets its import alone prints a warning."""
+    if not show:
+        return items
+    from tqdm.auto import tqdm
+
+    return tqdm(items, **kwargs)

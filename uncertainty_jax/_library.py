@@ -103,6 +103,26 @@ class ManeuverLibrary:
         """``num`` sequences drawn uniformly (with replacement), shape (num, M)."""
         return jax.random.randint(key, (num, num_maneuvers), 0, self.size)
 
+    def top_k(self, sequences, scores, k: int):
+        """The ``k`` sequences of highest ``scores`` (ties: the earlier first), as the
+        starts of :func:`tune_plans`: ``(Plan of batch (k,), their indices (k,))``.
+
+        ``sequences`` (N, M), ``scores`` (N,) with NaN counting as lowest, ``k`` in
+        [1, N].
+        """
+        seq = self._check(sequences)
+        if seq.ndim != 2:
+            raise ValueError(f"sequences must have shape (N, M), got {tuple(seq.shape)}")
+        score = np.asarray(scores, np.float64)
+        if score.shape != (seq.shape[0],):
+            raise ValueError(f"scores must have shape ({seq.shape[0]},), got {score.shape}")
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) \
+                or not 1 <= k <= seq.shape[0]:
+            raise ValueError(f"k must be an int in [1, {seq.shape[0]}] (the number of "
+                             f"sequences), got {k!r}")
+        order = np.argsort(-np.where(np.isnan(score), -np.inf, score), kind="stable")[:k]
+        return self.plan(seq[order]), order
+
     def propagate(self, sequences, times=None) -> Moments:
         """Moments along the plans that ``sequences`` (..., M) stand for.
 

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._batching import flat_inputs, grid_squarings
+from ._batching import flat_inputs, grid_squarings, with_progress
 from ._crossings import position_moments
 from ._estimators import ESTIMATORS, check_estimator
 from ._extended import check_linearization, grid_moments
@@ -210,8 +210,6 @@ def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str 
 def _pass_chunked(vehicle, plan, mean0, cov0, obstacles, batch, chunk, progress, kwargs):
     """The batch, flattened, in chunks of ``chunk`` plans (the last one padded, so that
     one compiled program serves all); results gathered on the host."""
-    from tqdm.auto import tqdm
-
     size = int(np.prod(batch, dtype=np.int64))
     vehicle_batched = vehicle.damping.ndim > 2
 
@@ -227,7 +225,7 @@ def _pass_chunked(vehicle, plan, mean0, cov0, obstacles, batch, chunk, progress,
     count = -(-size // chunk)
     out = np.empty((size,), np.dtype(kwargs["dtype"]))
     show = count >= 8 if progress is None else bool(progress)
-    for c in tqdm(range(count), desc="pass_probability", unit="chunk", disable=not show):
+    for c in with_progress(range(count), show, desc="pass_probability", unit="chunk"):
         lo, hi = c * chunk, min((c + 1) * chunk, size)
         take = np.minimum(np.arange(lo, lo + chunk), size - 1)  # pad with the last plan
         veh = jax.tree.unflatten(vdef, [x[take] for x in vparts]) if vehicle_batched \

@@ -1,65 +1,165 @@
-"""Gradient-based plan tuning: shortest plan that reaches the goal and passes safely."""
+"""Gradient-based plan tuning: the shortest plan that reaches the goal and passes safely.
+
+The problem, in the box-normalised variables ``z = (x − lo)/(hi − lo) ∈ [0, 1]^{3M}``
+(``x`` the surge speed, yaw rate and duration of each maneuver; sway stays as given):
+
+    minimise   T(z)/T₀ = Σ durations / T₀
+    subject to c_pass    = log(1 − P_pass) − log(1 − min_pass)          <= 0
+               c_goal    = (‖end − goal‖² − tol²) / tol²                <= 0
+               c_heading = (1 − cos(ψ_end − ψ_goal)) / (1 − cos tolψ) − 1 <= 0  (optional)
+               0 <= z <= 1
+
+``P_pass`` is :func:`pass_probability` with ``log_failure=True`` (accurate where
+``P_pass ≈ 1``), the end pose the exact reference's. The constraints and their Jacobians
+come from one jitted program (reverse mode through the risk, forward mode through the
+closed-form end pose), shared by every start of the same shape; scipy's SLSQP (Kraft's
+sequential least squares QP) solves the problem on the host from each start.
+"""
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._obstacles import check_obstacles
+from ._batching import host_squarings, with_progress
+from ._obstacles import cast_obstacles, check_obstacles
 from ._plan import Plan, arc, compose, start_poses
-from ._batching import host_squarings
 from ._risk import pass_batched
 from ._vehicle import Vehicle
 
+#: Slack on the constraints when a result is called feasible: P_pass may fall short of
+#: ``min_pass`` by this much, the goal distance may exceed its tolerance by this fraction.
+FEASIBILITY_SLACK = 1e-3
+#: A local optimum is reported converged when SLSQP succeeds and the projected gradient of
+#: the Lagrangian (in the normalised variables, objective T/T₀) is below this.
+KKT_TOLERANCE = 1e-4
+
+
+def _end_pose(velocities, durations):
+    pose0 = start_poses(velocities, durations)
+    return compose(pose0[-1], arc(velocities[-1], durations[-1]))
+
 
 def _end_position(velocities, durations):
-    pose0 = start_poses(velocities, durations)
-    return compose(pose0[-1], arc(velocities[-1], durations[-1]))[:2]
+    return _end_pose(velocities, durations)[:2]
+
+
+def _unpack(z, lo, hi, sway):
+    x = lo + (hi - lo) * z.reshape(sway.shape[0], 3)
+    return jnp.stack([x[:, 0], sway, x[:, 1]], -1), x[:, 2]
+
+
+@functools.partial(jax.jit, static_argnames=("squarings", "num_times", "has_heading"))
+def _evaluate(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, log_allowed, tol2,
+              heading_scale, *, squarings, num_times, has_heading):
+    """``(objective, its gradient, constraints (C,), their Jacobian (C, 3M), log_fail)``."""
+    dtype = z.dtype
+
+    def log_fail(zz):
+        vel, dur = _unpack(zz, lo, hi, sway)
+        out = pass_batched(vehicle, vel, dur, jnp.zeros(6, dtype), jnp.zeros((6, 6), dtype),
+                           obstacles, squarings=squarings, batch=(), dtype=jnp.dtype(dtype),
+                           num_times=num_times, estimator="rice", log_failure=True)
+        return out
+
+    def geometry(zz):
+        vel, dur = _unpack(zz, lo, hi, sway)
+        end = _end_pose(vel, dur)
+        gap = end[:2] - goal
+        rows = [(jnp.sum(gap**2) - tol2) / tol2]
+        if has_heading:
+            rows.append((1.0 - jnp.cos(end[2] - heading)) / heading_scale - 1.0)
+        return jnp.stack(rows)
+
+    lf, g_lf = jax.value_and_grad(log_fail)(z)
+    # A plan whose moments are invalid (NaN) counts as failing for sure, with no gradient:
+    # the optimiser is steered back by the other iterates, never handed a NaN.
+    bad = ~jnp.isfinite(lf)
+    lf = jnp.where(bad, 0.0, lf)
+    g_lf = jnp.where(bad | ~jnp.isfinite(g_lf), 0.0, g_lf)
+    c = jnp.concatenate([jnp.stack([lf - log_allowed]), geometry(z)])
+    jac = jnp.concatenate([g_lf[None], jax.jacfwd(geometry)(z)])
+    objective = lambda zz: jnp.sum(_unpack(zz, lo, hi, sway)[1]) / t0  # noqa: E731
+    f, g_f = jax.value_and_grad(objective)(z)
+    return f, g_f, c, jac, lf
 
 
 def tune_plan(vehicle: Vehicle, plan: Plan, obstacles, goal, goal_tolerance: float,
-              min_pass: float, *, speed_bounds=(0.05, 0.5), yaw_rate_bounds=(-0.4, 0.4),
-              duration_bounds=(0.5, 30.0), steps: int = 300, learning_rate: float = 0.01,
-              penalty: float = 10.0, num_times: int = 151, progress: bool | None = None):
+              min_pass: float, *, goal_heading=None, heading_tolerance: float = 0.1,
+              speed_bounds=(0.05, 0.5), yaw_rate_bounds=(-0.4, 0.4),
+              duration_bounds=(0.5, 30.0), steps: int = 300, num_times: int = 151,
+              progress: bool | None = None):
     """Minimise a plan's total time subject to ``P_pass >= min_pass`` and its reference
-    ending within ``goal_tolerance`` of ``goal``, by gradient (optax Adam).
+    ending within ``goal_tolerance`` of ``goal`` (and, optionally, within
+    ``heading_tolerance`` of ``goal_heading``), from one start: see :func:`tune_plans`,
+    whose arguments it takes with ``plan`` unbatched.
 
-    **Method.** The decision variables are the surge speeds ``u_r``, yaw rates ``r_r``
-    and durations of every maneuver (sway ``v_r`` is kept as given). The constraints are
-    scaled to
-
-    - ``c_pass = log(1 − P_pass) − log(1 − min_pass) <= 0`` (:func:`pass_probability`
-      with ``log_failure=True``, accurate where ``P_pass ≈ 1``);
-    - ``c_goal = (‖end − goal‖² − tol²) / tol² <= 0``;
-
-    and handled by an **augmented Lagrangian** (Powell–Hestenes–Rockafellar form for
-    inequalities): Adam steps on
-    ``T/T₀ + Σ [max(0, λ + μc)² − λ²] / (2μ)``, with the multipliers updated as
-    ``λ ← max(0, λ + μc)`` every 25 steps (when Adam's moments are also reset, so that
-    the steep early penalty does not damp the later steps). Bounds on speed, yaw rate and duration are
-    enforced exactly: Adam works on the box-normalised variables, clipped to [0, 1]
-    after every step. The returned plan is the
-    feasible iterate of least time, or the last iterate if none was feasible
-    (``info["feasible"]`` says which).
-
-    **Arguments:** ``vehicle`` (unbatched), ``plan`` (unbatched, the start), ``obstacles``
-    (list of :class:`Segment` / :class:`Polygon`), ``goal`` (2,) in metres,
-    ``goal_tolerance`` > 0, ``min_pass`` in (0, 1); the bounds as ``(low, high)``;
-    ``steps`` of Adam at ``learning_rate``; ``penalty`` μ; ``num_times`` for the risk's
-    time grid; ``progress`` shows a tqdm bar (default: when ``steps`` >= 1000).
-
-    **Returns:** ``(tuned_plan, info)``; ``info`` holds per-step arrays ``objective``
-    (total time), ``p_pass``, ``goal_distance``, ``c_pass``, ``c_goal``, and
-    ``feasible``, ``best_step``.
+    **Returns:** ``(tuned_plan, info)``, the entries of :func:`tune_plans`' ``info`` for
+    this one start (scalars and per-iteration histories).
     """
-    import optax
+    if not isinstance(plan, Plan) or plan.batch_shape != ():
+        raise TypeError("plan must be one (unbatched) uncertainty_jax.Plan")
+    plans, info = tune_plans(vehicle, Plan(plan.velocities[None], plan.durations[None]),
+                             obstacles, goal, goal_tolerance, min_pass,
+                             goal_heading=goal_heading, heading_tolerance=heading_tolerance,
+                             speed_bounds=speed_bounds, yaw_rate_bounds=yaw_rate_bounds,
+                             duration_bounds=duration_bounds, steps=steps,
+                             num_times=num_times, progress=progress)
+    one = {k: (v[0] if k not in ("best",) else v) for k, v in info.items()}
+    one.pop("best")
+    return Plan(plans.velocities[0], plans.durations[0]), one
+
+
+def tune_plans(vehicle: Vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
+               min_pass: float, *, goal_heading=None, heading_tolerance: float = 0.1,
+               speed_bounds=(0.05, 0.5), yaw_rate_bounds=(-0.4, 0.4),
+               duration_bounds=(0.5, 30.0), steps: int = 300, num_times: int = 151,
+               progress: bool | None = None):
+    """Tune many starting plans: each to a local optimum of the problem in the module
+    docstring (SLSQP on the jitted constraint program); every result, and the best.
+
+    **Arguments:**
+
+    - ``vehicle``: one (unbatched) :class:`Vehicle`.
+    - ``plans``: a :class:`Plan` of batch shape ``(B,)``, the starts (e.g. the top-k of a
+      :class:`ManeuverLibrary` evaluation), all with the same number of maneuvers.
+    - ``obstacles``: a list of :class:`Obstacle`; ``goal`` (2,) metres;
+      ``goal_tolerance`` > 0 metres; ``min_pass`` in (0, 1).
+    - ``goal_heading``: the end heading in radians, or None (default: free), within
+      ``heading_tolerance`` (radians, in (0, π)).
+    - ``speed_bounds``, ``yaw_rate_bounds``, ``duration_bounds``: ``(low, high)``; they
+      hold exactly for every returned plan (durations > 0).
+    - ``steps``: at most this many SLSQP iterations per start; ``num_times``: the risk's
+      time grid; ``progress``: a tqdm bar over the starts (default: 8 or more).
+
+    **Returns:** ``(tuned, info)``: ``tuned`` a :class:`Plan` (B,) and ``info`` a dict of
+    arrays over the starts:
+
+    - ``objective`` (total time), ``p_pass``, ``goal_distance``, ``heading_error``;
+    - ``feasible``: ``P_pass >= min_pass − 10⁻³``, the goal within ``goal_tolerance``
+      (+0.1 %) and, if asked, the heading within its tolerance;
+    - ``converged``: SLSQP reported success, the result is feasible and the projected
+      gradient of the Lagrangian, ``kkt_residual``, is below ``KKT_TOLERANCE``;
+    - ``violation``: the largest scaled constraint violation (0 where feasible);
+      ``message``: SLSQP's reason for stopping; ``iterations``;
+    - ``history``: per start, a dict of per-iteration lists ``objective``, ``p_pass``,
+      ``goal_distance``;
+    - ``best``: the index of the feasible start of least time (of least violation if
+      none is feasible).
+
+    A start that cannot be made feasible returns its least-violating iterate with
+    ``feasible = False``; nothing raises mid-optimisation and nothing is NaN.
+    """
+    from scipy.optimize import minimize
 
     if not isinstance(vehicle, Vehicle) or vehicle.damping.ndim != 2:
         raise TypeError("vehicle must be one (unbatched) uncertainty_jax.Vehicle")
-    if not isinstance(plan, Plan) or plan.batch_shape != ():
-        raise TypeError("plan must be one (unbatched) uncertainty_jax.Plan")
+    if not isinstance(plans, Plan) or len(plans.batch_shape) != 1 or plans.batch_shape[0] < 1:
+        raise TypeError("plans must be an uncertainty_jax.Plan of batch shape (B,), B >= 1")
     obstacles = check_obstacles(obstacles)
     goal = _checks.as_float_array(goal, "goal", (2,))
     _checks.check_finite(goal, "goal")
@@ -67,95 +167,170 @@ def tune_plan(vehicle: Vehicle, plan: Plan, obstacles, goal, goal_tolerance: flo
         raise ValueError(f"goal_tolerance must be > 0, got {goal_tolerance!r}")
     if not (0.0 < float(min_pass) < 1.0):
         raise ValueError(f"min_pass must lie in (0, 1), got {min_pass!r}")
-    for name, (lo, hi) in (("speed_bounds", speed_bounds), ("yaw_rate_bounds",
-                           yaw_rate_bounds), ("duration_bounds", duration_bounds)):
-        if not lo < hi:
-            raise ValueError(f"{name} must be (low, high) with low < high, got {(lo, hi)}")
-    if duration_bounds[0] <= 0:
+    has_heading = goal_heading is not None
+    if has_heading:
+        goal_heading = float(goal_heading)
+        if not np.isfinite(goal_heading):
+            raise ValueError(f"goal_heading must be finite or None, got {goal_heading!r}")
+        if not (0.0 < float(heading_tolerance) < np.pi):
+            raise ValueError(f"heading_tolerance must lie in (0, π), got "
+                             f"{heading_tolerance!r}")
+    bounds = {}
+    for name, pair in (("speed_bounds", speed_bounds), ("yaw_rate_bounds", yaw_rate_bounds),
+                       ("duration_bounds", duration_bounds)):
+        try:
+            lo_, hi_ = (float(v) for v in pair)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be (low, high), got {pair!r}") from None
+        if not (np.isfinite(lo_) and np.isfinite(hi_) and lo_ < hi_):
+            raise ValueError(f"{name} must be (low, high) with low < high, got {pair!r}")
+        bounds[name] = (lo_, hi_)
+    if bounds["duration_bounds"][0] <= 0:
         raise ValueError("duration_bounds must be positive")
-    if not isinstance(steps, (int, np.integer)) or steps < 1:
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
         raise ValueError(f"steps must be a positive int, got {steps!r}")
+    if isinstance(num_times, bool) or not isinstance(num_times, (int, np.integer)) \
+            or num_times < 3:
+        raise ValueError(f"num_times must be an int >= 3, got {num_times!r}")
 
-    dtype = jnp.result_type(vehicle.damping, plan.velocities)
-    vel0 = jnp.asarray(plan.velocities, dtype)
-    dur0 = jnp.asarray(plan.durations, dtype)
-    sway = vel0[:, 1]
-    lo = jnp.asarray([speed_bounds[0], yaw_rate_bounds[0], duration_bounds[0]], dtype)
-    hi = jnp.asarray([speed_bounds[1], yaw_rate_bounds[1], duration_bounds[1]], dtype)
-    x0 = jnp.clip(jnp.stack([vel0[:, 0], vel0[:, 2], dur0], -1), lo, hi)  # (M, 3)
-    t0 = float(jnp.sum(dur0))
+    dtype = jnp.result_type(vehicle.damping, plans.velocities)
+    vel0 = np.asarray(plans.velocities, np.float64)
+    dur0 = np.asarray(plans.durations, np.float64)
+    count, m = dur0.shape
+    sway = vel0[:, :, 1]
+    lo = np.array([bounds["speed_bounds"][0], bounds["yaw_rate_bounds"][0],
+                   bounds["duration_bounds"][0]])
+    hi = np.array([bounds["speed_bounds"][1], bounds["yaw_rate_bounds"][1],
+                   bounds["duration_bounds"][1]])
     # One static number of doublings for every plan within the bounds.
-    m = plan.num_maneuvers
-    extreme = np.array([[speed_bounds[1], float(np.max(np.abs(np.asarray(sway)))),
-                         max(abs(yaw_rate_bounds[0]), abs(yaw_rate_bounds[1]))]] * m)
-    squarings = host_squarings(vehicle, extreme, np.full(m, duration_bounds[1]),
-                                np.array([duration_bounds[1] * m / (num_times - 1)] * 2))
-    obstacles = [jax.tree.map(lambda x: jnp.asarray(x, dtype), ob) for ob in obstacles]
-    log_allowed = float(np.log1p(-min_pass))
+    extreme = np.array([[hi[0], float(np.max(np.abs(sway), initial=0.0)),
+                         max(abs(lo[1]), abs(hi[1]))]] * m)
+    squarings = host_squarings(vehicle, extreme, np.full(m, hi[2]),
+                               np.array([hi[2] * m / (num_times - 1)] * 2))
+    obstacles = cast_obstacles(obstacles, dtype)
+    log_allowed = float(np.log1p(-float(min_pass)))
     tol2 = float(goal_tolerance) ** 2
+    heading_scale = float(1.0 - np.cos(heading_tolerance)) if has_heading else 1.0
+    as_dtype = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    consts = dict(vehicle=vehicle, obstacles=obstacles, goal=as_dtype(goal),
+                  heading=as_dtype(goal_heading if has_heading else 0.0),
+                  lo=as_dtype(lo), hi=as_dtype(hi), log_allowed=as_dtype(log_allowed),
+                  tol2=as_dtype(tol2), heading_scale=as_dtype(heading_scale))
+    static = dict(squarings=squarings, num_times=int(num_times), has_heading=has_heading)
 
-    # Adam works on box-normalised variables z = (x − lo) / (hi − lo) ∈ [0, 1]^(M×3).
-    def unpack(z):
-        x = lo + (hi - lo) * z
-        return jnp.stack([x[:, 0], sway, x[:, 1]], -1), x[:, 2]
+    results = []
+    show = count >= 8 if progress is None else bool(progress)
+    for b in with_progress(range(count), show, desc="tune_plans", unit="start"):
+        x0 = np.clip(np.stack([vel0[b, :, 0], vel0[b, :, 2], dur0[b]], -1), lo, hi)
+        t0 = float(np.sum(x0[:, 2]))
+        evaluate = _cached(lambda z, b=b, t0=t0: _evaluate(
+            as_dtype(z), sway=as_dtype(sway[b]), t0=as_dtype(t0), **consts, **static))
+        results.append(_solve(minimize, evaluate, ((x0 - lo) / (hi - lo)).ravel(), steps,
+                              lo, hi, sway[b], goal, float(goal_tolerance),
+                              float(min_pass), goal_heading, heading_tolerance))
+    vel = np.stack([r["velocities"] for r in results])
+    dur = np.stack([r["durations"] for r in results])
+    keys = ("objective", "p_pass", "goal_distance", "heading_error", "feasible", "converged",
+            "violation", "kkt_residual", "iterations")
+    info = {k: np.asarray([r[k] for r in results]) for k in keys}
+    info["message"] = [r["message"] for r in results]
+    info["history"] = [r["history"] for r in results]
+    score = np.where(info["feasible"], info["objective"], np.inf)
+    info["best"] = int(np.argmin(score)) if np.isfinite(score).any() \
+        else int(np.argmin(info["violation"]))
+    return Plan(jnp.asarray(vel, dtype), jnp.asarray(dur, dtype)), info
 
-    def constraints(x):
-        vel, dur = unpack(x)
-        log_fail = pass_batched(vehicle, vel, dur, jnp.zeros(6, dtype),
-                                 jnp.zeros((6, 6), dtype), obstacles, squarings=squarings,
-                                 batch=(), dtype=jnp.dtype(dtype), num_times=num_times,
-                                 estimator="rice", log_failure=True)
-        gap = _end_position(vel, dur) - goal
-        return jnp.stack([log_fail - log_allowed, (jnp.sum(gap**2) - tol2) / tol2]), log_fail
 
-    def lagrangian(x, lam):
-        c, log_fail = constraints(x)
-        aug = (jnp.maximum(0.0, lam + penalty * c) ** 2 - lam**2) / (2 * penalty)
-        return jnp.sum(unpack(x)[1]) / t0 + jnp.sum(aug), (c, log_fail)
+def _cached(fn):
+    """``fn(z)`` as numpy, remembered for the last ``z``: SLSQP asks for the objective,
+    the constraints and their Jacobians at the same point in separate calls."""
+    last = {}
 
-    opt = optax.adam(learning_rate, b2=0.99)
+    def get(z):
+        key = np.asarray(z, np.float64).tobytes()
+        if key not in last:
+            last.clear()
+            last[key] = tuple(np.asarray(v, np.float64) for v in fn(np.asarray(z)))
+        return last[key]
 
-    @jax.jit
-    def step(x, state, lam):
-        (_, (c, log_fail)), grad = jax.value_and_grad(lagrangian, has_aux=True)(x, lam)
-        grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
-        updates, state = opt.update(grad, state, x)
-        x_new = jnp.clip(optax.apply_updates(x, updates), 0.0, 1.0)
-        return x_new, state, c, log_fail
+    return get
 
-    x = (x0 - lo) / (hi - lo)
-    state = opt.init(x)
-    lam = jnp.zeros(2, dtype)
-    hist = {k: [] for k in ("objective", "p_pass", "goal_distance", "c_pass", "c_goal")}
-    best, best_time, best_step = None, np.inf, -1
-    show = steps >= 1000 if progress is None else progress
-    bar = None
-    if show:
-        from tqdm.auto import tqdm
 
-        bar = tqdm(total=steps, desc="tune_plan")
-    for k in range(steps):
-        x_prev = x
-        x, state, c, log_fail = step(x, state, lam)
-        c = np.asarray(c)
-        total = float(jnp.sum(unpack(x_prev)[1]))
-        dist = float(jnp.linalg.norm(_end_position(*unpack(x_prev)) - goal))
-        hist["objective"].append(total)
-        hist["p_pass"].append(float(-np.expm1(float(log_fail))))
-        hist["goal_distance"].append(dist)
-        hist["c_pass"].append(float(c[0]))
-        hist["c_goal"].append(float(c[1]))
-        if np.all(c <= 0) and total < best_time:
-            best, best_time, best_step = x_prev, total, k
-        if (k + 1) % 25 == 0:  # outer iteration: multipliers, fresh Adam moments
-            lam = jnp.maximum(0.0, lam + penalty * jnp.asarray(c, dtype))
-            state = opt.init(x)
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
-    feasible = best is not None
-    vel, dur = unpack(best if feasible else x)
-    info = {k: np.asarray(v) for k, v in hist.items()}
-    info.update(feasible=feasible, best_step=best_step)
-    return Plan(vel, dur), info
+def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goal_heading,
+           heading_tolerance):
+    """SLSQP from ``z0``; the returned point is its result if feasible, else the best
+    feasible iterate, else the least-violating one."""
+    n = z0.size
+    seen = []
+
+    def record(z):
+        f, _, c, _, lf = evaluate(z)
+        seen.append((np.array(z, np.float64), float(f), c.copy(), float(lf)))
+
+    record(z0)
+    res = minimize(lambda z: float(evaluate(z)[0]), z0, jac=lambda z: evaluate(z)[1],
+                   bounds=[(0.0, 1.0)] * n, method="SLSQP", callback=record,
+                   constraints=[{"type": "ineq", "fun": lambda z: -evaluate(z)[2],
+                                 "jac": lambda z: -evaluate(z)[3]}],
+                   options={"maxiter": int(steps), "ftol": 1e-10})
+    final = np.clip(np.asarray(res.x, np.float64), 0.0, 1.0)
+    record(final)
+
+    def judge(z):
+        vel, dur = (np.asarray(v, np.float64) for v in _unpack(jnp.asarray(z), jnp.asarray(lo),
+                                                                  jnp.asarray(hi),
+                                                                  jnp.asarray(sway)))
+        _, _, c, _, lf = evaluate(z)
+        p_pass = float(-np.expm1(lf))
+        end = np.asarray(_end_pose(jnp.asarray(vel), jnp.asarray(dur)), np.float64)
+        dist = float(np.hypot(*(end[:2] - np.asarray(goal))))
+        heading_error = float(np.abs(np.angle(np.exp(1j * (end[2] - goal_heading))))) \
+            if goal_heading is not None else 0.0
+        ok = p_pass >= min_pass - FEASIBILITY_SLACK and dist <= tol * (1 + FEASIBILITY_SLACK)
+        if goal_heading is not None:
+            ok = ok and heading_error <= heading_tolerance * (1 + FEASIBILITY_SLACK)
+        violation = max(0.0, float(np.max(c)))
+        return dict(velocities=vel, durations=dur, objective=float(np.sum(dur)),
+                    p_pass=p_pass, goal_distance=dist, heading_error=heading_error,
+                    feasible=bool(ok), violation=0.0 if ok else violation)
+
+    out = judge(final)
+    if not out["feasible"]:
+        cands = [judge(z) for z, *_ in seen]
+        feas = [c for c in cands if c["feasible"]]
+        out = min(feas, key=lambda c: c["objective"]) if feas \
+            else min(cands, key=lambda c: c["violation"])
+        z_out = None
+    else:
+        z_out = final
+    out["kkt_residual"] = _kkt_residual(evaluate, z_out) if z_out is not None else np.inf
+    out["converged"] = bool(res.success and out["feasible"]
+                            and out["kkt_residual"] <= KKT_TOLERANCE)
+    out["message"] = str(res.message)
+    out["iterations"] = int(res.nit)
+    hist = {"objective": [], "p_pass": [], "goal_distance": []}
+    for z, f, c, lf in seen[:-1]:
+        vel, dur = _unpack(jnp.asarray(z), jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(sway))
+        hist["objective"].append(float(jnp.sum(dur)))
+        hist["p_pass"].append(float(-np.expm1(lf)))
+        hist["goal_distance"].append(float(jnp.linalg.norm(_end_position(vel, dur)
+                                                           - jnp.asarray(goal))))
+    out["history"] = hist
+    return out
+
+
+def _kkt_residual(evaluate, z, active=1e-3, edge=1e-9):
+    """The projected gradient of the Lagrangian at ``z``, ``‖z − Π(z − ∇L)‖∞``, with
+    non-negative multipliers of the (nearly) active constraints fitted by NNLS on the
+    coordinates off their bounds."""
+    from scipy.optimize import nnls
+
+    _, g_f, c, jac, _ = evaluate(z)
+    act = c >= -active
+    free = (z > edge) & (z < 1.0 - edge)
+    lam = np.zeros_like(c)
+    if act.any() and free.any():
+        lam_act, _ = nnls(jac[act][:, free].T, -g_f[free])
+        lam[act] = lam_act
+    grad = g_f + jac.T @ lam
+    return float(np.max(np.abs(z - np.clip(z - grad, 0.0, 1.0))))
