@@ -184,3 +184,17 @@ def test_readme_python_examples_run():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=600, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+@pytest.mark.slow
+def test_tuning_benchmark_quick(tmp_path):
+    rows = _run_quick(tmp_path, "tuning")["results"]
+    assert len(rows) == 1
+    row = rows[0]
+    ours, ref = row["tune_plan"], row["reference"]
+    assert ours["feasible"] and ours["converged"] and ours["kkt_residual"] < 1e-4
+    # Against the independent trust-constr multi-start on the same problem.
+    assert ref["total_time"] is not None and row["ratio_tune_plan"] < 1.02
+    assert ours["p_pass"] >= row["min_pass"] - 1e-3
+    assert ours["goal_distance"] <= row["goal_tolerance"] * (1 + 1e-3)
+    assert row["tune_plans"]["starts"] == 2 and row["tune_plans"]["feasible"] >= 1
