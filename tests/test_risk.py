@@ -138,7 +138,7 @@ def test_batched_equals_loop_and_composes_with_jit_and_vmap(tank):
 
 @pytest.mark.slow
 def test_blocked_forward_pass_equals_single_plans_and_forward_mode_matches_fd(tank, paper):
-    # 70 plans: one full block of the forward pass (64) and a remainder of 6.
+    # 70 plans: one full block of the forward pass (64) and 6 more, padded to a block.
     rng = np.random.default_rng(3)
     vel = np.asarray(paper.velocities) * rng.uniform(0.95, 1.05, (70, 3, 1))
     dur = np.broadcast_to(np.asarray(paper.durations), (70, 3))

@@ -88,16 +88,24 @@ def _pass_rows(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_b
     times, nodes), then stay in cache instead of passing through memory between fusions.
     Derivatives go through the plain ``vmap`` (the JVP rule below): reverse mode through
     the blocked loop would stack its residuals per block.
+
+    The batch is padded (with copies of its last plan) to a whole number of blocks: a
+    remainder would be a second, separately compiled copy of the block's program, and
+    compilation is most of a first call's time.
     """
-    block = max(1, min(velocities.shape[0], _BLOCK))
+    size = velocities.shape[0]
+    block = max(1, min(size, _BLOCK))
     rows = (velocities, durations, mean0, cov0) + ((vehicle,) if vehicle_batched else ())
+    pad = -size % block
+    if pad:
+        rows = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), rows)
 
     def one(xs):
         veh = xs[4] if vehicle_batched else vehicle
         return _pass_one(veh, *xs[:4], obstacles, squarings, num_times, estimator,
                          log_failure, linearization)
 
-    return jax.lax.map(one, rows, batch_size=block)
+    return jax.lax.map(one, rows, batch_size=block)[:size]
 
 
 @_pass_rows.defjvp
