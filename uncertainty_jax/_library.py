@@ -20,11 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
+from ._batching import host_squarings
 from ._dynamics import error_dynamics
 from ._linalg import congruence, mv
-from ._plan import Plan, arc, compose
-from ._batching import host_squarings
 from ._moments import RESULTS, Moments, result_code
+from ._plan import Plan, arc, compose
 from ._propagate import propagate
 from ._transition import transition
 from ._vehicle import Vehicle

@@ -25,7 +25,8 @@ class RESULTS(enum.IntEnum):
     - ``too_few_squarings`` (2): the static number of doublings does not cover some
       operator's ``‖A₀‖₁ τ`` (pass a larger ``squarings``). Every field is NaN.
     - ``nonfinite`` (3): the moments overflowed (an unstable closed loop over a long
-      plan); the entries hold the overflowed values (inf or NaN).
+      plan); the closed form keeps the overflowed values (inf or NaN), the extended
+      propagation (``linearization="mean"``) sets every field NaN.
     - ``heading_out_of_range`` (4): with ``linearization="mean"``, the mean heading
       error left ±π/2 somewhere on the internal grid: the vehicle no longer follows its
       reference. Every field is NaN.

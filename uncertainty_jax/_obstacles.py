@@ -12,8 +12,8 @@ An obstacle tells the rest of the library two things (:class:`Obstacle`):
 From these, :func:`edges` gives the directed edges ``a → a + L·u`` with unit normals
 ``n`` (outward for a region), which the estimators (``_crossings``, ``_estimators``), the
 Monte Carlo counting (:func:`polyline_hits`) and the plots use. A new shape implements
-``boundary`` and ``closed`` in this file and nothing else changes: :class:`Circle` is a
-region through its circumscribed regular polygon.
+``boundary`` and ``closed`` (here, or in a user's own code) and nothing else changes:
+:class:`Circle` is a region through its circumscribed regular polygon.
 """
 
 from __future__ import annotations

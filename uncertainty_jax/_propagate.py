@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._dynamics import error_dynamics
 from ._batching import flat, flat_inputs, grid_squarings, host_squarings, steps_for, time_mode
+from ._dynamics import error_dynamics
 from ._extended import MEAN_STEP, check_linearization, moments_at
 from ._linalg import congruence, mv, pack_sym, unpack_sym
 from ._moments import RESULTS, Moments, result_code

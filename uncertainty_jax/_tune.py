@@ -44,10 +44,6 @@ def _end_pose(velocities, durations):
     return compose(pose0[-1], arc(velocities[-1], durations[-1]))
 
 
-def _end_position(velocities, durations):
-    return _end_pose(velocities, durations)[:2]
-
-
 def _unpack(z, lo, hi, sway):
     x = lo + (hi - lo) * z.reshape(sway.shape[0], 3)
     return jnp.stack([x[:, 0], sway, x[:, 1]], -1), x[:, 2]
@@ -56,7 +52,8 @@ def _unpack(z, lo, hi, sway):
 @functools.partial(jax.jit, static_argnames=("squarings", "num_times", "has_heading"))
 def _evaluate(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, log_allowed, tol2,
               heading_scale, *, squarings, num_times, has_heading):
-    """``(objective, its gradient, constraints (C,), their Jacobian (C, 3M), log_fail)``."""
+    """``(objective, its gradient, constraints (C,), their Jacobian (C, 3M), log_fail,
+    end pose (3,))``."""
     dtype = z.dtype
 
     def log_fail(zz):
@@ -85,7 +82,7 @@ def _evaluate(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, log_allowe
     jac = jnp.concatenate([g_lf[None], jax.jacfwd(geometry)(z)])
     objective = lambda zz: jnp.sum(_unpack(zz, lo, hi, sway)[1]) / t0  # noqa: E731
     f, g_f = jax.value_and_grad(objective)(z)
-    return f, g_f, c, jac, lf
+    return f, g_f, c, jac, lf, _end_pose(*_unpack(z, lo, hi, sway))
 
 
 def tune_plan(vehicle: Vehicle, plan: Plan, obstacles, goal, goal_tolerance: float,
@@ -109,8 +106,7 @@ def tune_plan(vehicle: Vehicle, plan: Plan, obstacles, goal, goal_tolerance: flo
                              speed_bounds=speed_bounds, yaw_rate_bounds=yaw_rate_bounds,
                              duration_bounds=duration_bounds, steps=steps,
                              num_times=num_times, progress=progress)
-    one = {k: (v[0] if k not in ("best",) else v) for k, v in info.items()}
-    one.pop("best")
+    one = {k: v[0] for k, v in info.items() if k != "best"}
     return Plan(plans.velocities[0], plans.durations[0]), one
 
 
@@ -261,11 +257,11 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
     """SLSQP from ``z0``; the returned point is its result if feasible, else the best
     feasible iterate, else the least-violating one."""
     n = z0.size
-    seen = []
+    seen = []  # (z, constraints, log_fail, end pose) of every iterate, from the program
 
     def record(z):
-        f, _, c, _, lf = evaluate(z)
-        seen.append((np.array(z, np.float64), float(f), c.copy(), float(lf)))
+        _, _, c, _, lf, end = evaluate(z)
+        seen.append((np.array(z, np.float64), c.copy(), float(lf), end.copy()))
 
     record(z0)
     res = minimize(lambda z: float(evaluate(z)[0]), z0, jac=lambda z: evaluate(z)[1],
@@ -276,13 +272,11 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
     final = np.clip(np.asarray(res.x, np.float64), 0.0, 1.0)
     record(final)
 
-    def judge(z):
-        vel, dur = (np.asarray(v, np.float64) for v in _unpack(jnp.asarray(z), jnp.asarray(lo),
-                                                                  jnp.asarray(hi),
-                                                                  jnp.asarray(sway)))
-        _, _, c, _, lf = evaluate(z)
+    def judge(z, c, lf, end):
+        x = lo + (hi - lo) * z.reshape(-1, 3)
+        vel = np.stack([x[:, 0], sway, x[:, 1]], -1)
+        dur = x[:, 2]
         p_pass = float(-np.expm1(lf))
-        end = np.asarray(_end_pose(jnp.asarray(vel), jnp.asarray(dur)), np.float64)
         dist = float(np.hypot(*(end[:2] - np.asarray(goal))))
         heading_error = float(np.abs(np.angle(np.exp(1j * (end[2] - goal_heading))))) \
             if goal_heading is not None else 0.0
@@ -294,9 +288,9 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
                     p_pass=p_pass, goal_distance=dist, heading_error=heading_error,
                     feasible=bool(ok), violation=0.0 if ok else violation)
 
-    out = judge(final)
+    out = judge(*seen[-1])
     if not out["feasible"]:
-        cands = [judge(z) for z, *_ in seen]
+        cands = [judge(*it) for it in seen]
         feas = [c for c in cands if c["feasible"]]
         out = min(feas, key=lambda c: c["objective"]) if feas \
             else min(cands, key=lambda c: c["violation"])
@@ -308,14 +302,9 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
                             and out["kkt_residual"] <= KKT_TOLERANCE)
     out["message"] = str(res.message)
     out["iterations"] = int(res.nit)
-    hist = {"objective": [], "p_pass": [], "goal_distance": []}
-    for z, f, c, lf in seen[:-1]:
-        vel, dur = _unpack(jnp.asarray(z), jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(sway))
-        hist["objective"].append(float(jnp.sum(dur)))
-        hist["p_pass"].append(float(-np.expm1(lf)))
-        hist["goal_distance"].append(float(jnp.linalg.norm(_end_position(vel, dur)
-                                                           - jnp.asarray(goal))))
-    out["history"] = hist
+    iterates = [judge(*it) for it in seen[:-1]]
+    out["history"] = {k: [it[k] for it in iterates]
+                      for k in ("objective", "p_pass", "goal_distance")}
     return out
 
 
@@ -325,7 +314,7 @@ def _kkt_residual(evaluate, z, active=1e-3, edge=1e-9):
     coordinates off their bounds."""
     from scipy.optimize import nnls
 
-    _, g_f, c, jac, _ = evaluate(z)
+    _, g_f, c, jac, _, _ = evaluate(z)
     act = c >= -active
     free = (z > edge) & (z < 1.0 - edge)
     lam = np.zeros_like(c)
