@@ -24,12 +24,13 @@ def test_drift_linearises_to_the_papers_coefficients(make):
     vel = jnp.array([0.3, 0.02, 0.2])
     a0, d, _ = error_dynamics(veh, vel)
     zero = jnp.zeros(6)
-    np.testing.assert_allclose(local_jacobian(veh, vel, zero), a0, atol=1e-12)
-    np.testing.assert_allclose(local_drift(veh, vel, zero), d, atol=1e-14)
+    trim = veh.trim(vel)
+    np.testing.assert_allclose(local_jacobian(veh, trim, vel, zero), a0, atol=1e-12)
+    np.testing.assert_allclose(local_drift(veh, trim, vel, zero), d, atol=1e-14)
     ref_a0, ref_d, _ = a0_d_w(veh, np.asarray(vel))
     np.testing.assert_allclose(a0, ref_a0, atol=1e-12)
     e = np.array([0.05, -0.03, 0.02, 0.1, -0.2, 0.4])
-    np.testing.assert_allclose(local_drift(veh, vel, jnp.asarray(e)),
+    np.testing.assert_allclose(local_drift(veh, trim, vel, jnp.asarray(e)),
                                local_drift_np(veh, vel, e), atol=1e-13)
 
 
@@ -108,7 +109,7 @@ def test_float32(tank, paper):
 
 
 def test_bad_input_and_a_vehicle_that_cannot_follow(tank, paper):
-    with pytest.raises(ValueError, match=r"linearization must be one of \('mean', 'reference'\)"):
+    with pytest.raises(ValueError, match=r"linearization must be one of \('mean', 'sigma', 'reference'\)"):
         uj.propagate(tank, paper, [1.0], linearization="ekf")
     with pytest.raises(ValueError, match="linearization must be one of"):
         uj.pass_probability(tank, paper, [uj.Segment([4.48, 0.0], [4.48, 2.5])],

@@ -122,7 +122,8 @@ def test_estimators_are_one_family():
 def test_result_codes_summarise_to_valid():
     assert [r.name for r in uj.RESULTS] == ["successful", "invalid_input",
                                           "too_few_squarings", "nonfinite",
-                                          "heading_out_of_range", "unstable"]
+                                          "heading_out_of_range", "unstable",
+                                          "trim_infeasible"]
     m = uj.Moments(jnp.zeros((2, 1, 6)), jnp.zeros((2, 1, 6, 6)), jnp.zeros((2, 1, 3)),
                    jnp.array([0, 3], jnp.int32))
     np.testing.assert_array_equal(m.valid, [True, False])

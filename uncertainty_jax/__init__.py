@@ -2,6 +2,7 @@
 
 from ._library import ManeuverLibrary as ManeuverLibrary
 from ._lqr import design_gains as design_gains
+from ._model import VehicleModel as VehicleModel
 from ._moments import Moments as Moments
 from ._moments import RESULTS as RESULTS
 from ._montecarlo import Samples as Samples
@@ -10,6 +11,9 @@ from ._obstacles import Circle as Circle
 from ._obstacles import Obstacle as Obstacle
 from ._obstacles import Polygon as Polygon
 from ._obstacles import Segment as Segment
+from ._otter import otter as otter
+from ._otter import otter_dynamics as otter_dynamics
+from ._otter import otter_parameters as otter_parameters
 from ._plan import Plan as Plan
 from ._plan import paper_plan as paper_plan
 from ._plotting import plot_corridor as plot_corridor

@@ -26,9 +26,10 @@ def flat_inputs(vehicle, velocities, durations, mean0, cov0, batch, dtype):
     """The plan-batch inputs broadcast to ``batch`` and flattened to one leading axis;
     the vehicle only where it has batch axes of its own. Returns
     ``(vehicle, vehicle_batched, velocities, durations, mean0, cov0)``."""
-    vehicle_batched = vehicle.damping.ndim > 2
+    core = len(vehicle.batch_shape)
+    vehicle_batched = core > 0
     if vehicle_batched:
-        vehicle = jax.tree_util.tree_map(lambda x: flat(x, x.shape[-2:], batch, dtype),
+        vehicle = jax.tree_util.tree_map(lambda x: flat(x, x.shape[core:], batch, dtype),
                                          vehicle)
     m = velocities.shape[-2]
     return (vehicle, vehicle_batched, flat(velocities, (m, 3), batch, dtype),
@@ -39,14 +40,10 @@ def flat_inputs(vehicle, velocities, durations, mean0, cov0, batch, dtype):
 def host_squarings(vehicle, velocities, durations, times):
     """Doublings needed for the whole-maneuver and the between-times operators, from a
     bound on ``‖A₀‖₁`` and the longest maneuver and gap between times."""
-    k = np.asarray(vehicle.gains, np.float64)
-    b = np.asarray(vehicle.input_matrix, np.float64)
-    a = np.asarray(vehicle.damping, np.float64)
-    top = np.concatenate([a - b @ k[..., :, :3], -b @ k[..., :, 3:]], axis=-1)
     # ‖A₀‖₁ <= largest column sum of the feedback rows + that of [I₃, S_νᵀ] (29).
     vel = np.abs(np.asarray(velocities, np.float64))
     speed = np.max(vel.sum(-1), initial=0.0)
-    bound = float(np.max(np.abs(top).sum(-2), initial=0.0)) + max(1.0, speed)
+    bound = vehicle.feedback_bound(velocities) + max(1.0, speed)
     dur = np.asarray(durations, np.float64)
     longest = float(np.max(dur, initial=0.0))
     ts = np.sort(np.asarray(times, np.float64), axis=-1)
@@ -60,11 +57,9 @@ def host_squarings(vehicle, velocities, durations, times):
 def grid_squarings(vehicle, plan, num_times):
     """:func:`host_squarings` for the even grid ``linspace(0, T, num_times)`` of every
     plan, or ``None`` where the values are traced."""
-    leaves = (vehicle.damping, vehicle.input_matrix, vehicle.gains, plan.velocities,
-              plan.durations)
-    if not _checks.is_concrete(*leaves):
+    if not _checks.is_concrete(*jax.tree.leaves(vehicle), plan.velocities, plan.durations):
         return None
-    step = np.asarray(plan.total_duration, np.float64)[..., None] / (num_times - 1)
+    step = np.asarray(plan.durations, np.float64).sum(-1)[..., None] / (num_times - 1)
     return host_squarings(vehicle, plan.velocities, plan.durations,
                           np.broadcast_to(step, step.shape[:-1] + (2,)))
 
@@ -102,7 +97,7 @@ def steps_for(plan, num_steps, longest_step):
     if num_steps is None:
         if not _checks.is_concrete(plan.durations):
             return 301
-        longest = float(np.max(np.asarray(plan.total_duration, np.float64), initial=0.0))
+        longest = float(np.max(np.asarray(plan.durations, np.float64).sum(-1), initial=0.0))
         return max(3, int(np.ceil(longest / longest_step)) + 1)
     if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) \
             or num_steps < 3:

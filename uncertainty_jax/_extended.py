@@ -36,7 +36,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._dynamics import error_dynamics
+from ._dynamics import error_dynamics, trim_checks
 from ._linalg import congruence, mm, mv, pack_sym, unpack_sym
 from ._moments import RESULTS, result_code
 from ._nonlinear import local_drift, local_jacobian
@@ -52,7 +52,7 @@ MAX_HEADING_ERROR = 0.5 * jnp.pi
 MEAN_STEP = 0.1
 
 #: The linearisations that :func:`propagate` and :func:`pass_probability` accept.
-LINEARIZATIONS = ("mean", "reference")
+LINEARIZATIONS = ("mean", "sigma", "reference")
 
 
 def check_linearization(linearization) -> str:
@@ -131,27 +131,48 @@ def grid_schedule(a0, w, velocities, durations, num_times, squarings):
                         jnp.asarray(4 * num), jnp.all(ok_ops))
 
 
-def mean_step(vehicle, a0, d, velocities, sched, m, j, f, h):
+def mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h, cov=None):
     """One step of the mean, and the correction of the step's linearised flow; see the
     module docstring.
 
     Returns ``(m⁺, B)``: the new mean (before any jump), and ``B = e^{hΔA}`` with
-    ``ΔA = A(m_mid) − A₀``, the factor that the linearised error's flow adds to the
-    reference-linear one.
+    ``ΔA = A − A₀``, the factor that the linearised error's flow adds to the
+    reference-linear one. ``A`` is the Jacobian at the step's midpoint mean ``m_mid``;
+    given the covariance ``cov`` (``linearization="sigma"``), it is the statistical
+    linearisation ``E[∂F/∂e]`` over ``N(m_mid, Σ)`` (which by Stein's lemma makes
+    ``E[F(e)(e − m)ᵀ] = E[∂F/∂e] Σ`` in the covariance equation), by the unscented
+    points of :func:`sigma_points`.
     """
-    a, dj, nu = a0[j], d[j], velocities[j]
+    a, dj, nu, trim = a0[j], d[j], velocities[j], trims.at(j)
     lin = mv(sched.phi[f], m)
     gg = sched.g[f]
 
     def n(e):
-        return local_drift(vehicle, nu, e) - mv(a, e) - dj
+        return local_drift(vehicle, trim, nu, e) - mv(a, e) - dj
 
     n0 = n(m)
     pred = lin + mv(gg, dj + n0)
     new = lin + mv(gg, dj + 0.5 * (n0 + n(pred)))
-    x = h * (local_jacobian(vehicle, nu, 0.5 * (m + new)) - a)
+    mid = 0.5 * (m + new)
+    if cov is None:
+        jac = local_jacobian(vehicle, trim, nu, mid)
+    else:
+        jac = jnp.mean(jax.vmap(lambda e: local_jacobian(vehicle, trim, nu, e))(
+            sigma_points(mid, cov)), axis=0)
+    x = h * (jac - a)
     x2 = mm(x, x)
     return new, jnp.eye(6, dtype=m.dtype) + x + 0.5 * x2 + mm(x2, x) / 6.0
+
+
+def sigma_points(mean, cov):
+    """The 2n unscented points ``mean ± √(n λ_i) v_i`` of ``N(mean, cov)`` (n = 6), on
+    the principal axes ``(λ_i, v_i)`` of ``cov``. (Any square root gives a rule exact
+    for cubic drifts; for drag ``|v|v`` the principal axes measured closest to Monte
+    Carlo on :func:`otter`, a Cholesky factor up to twice as far.)"""
+    n = mean.shape[-1]
+    lam, vec = jnp.linalg.eigh(0.5 * (cov + cov.T))
+    root = (vec * jnp.sqrt(n * jnp.maximum(lam, 0.0))).T  # rows: √(n λ_i) v_i
+    return jnp.concatenate([mean + root, mean - root])
 
 
 def flow_cov(ph, b, qh, cov):
@@ -159,20 +180,23 @@ def flow_cov(ph, b, qh, cov):
     return congruence(ph, congruence(b, congruence(ph, cov) + qh)) + qh
 
 
-def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings):
+def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, statistical):
     """The scan over a plan's grid events: the mean and covariance after every event
     (after its jump, if any), (E, 6) and (E, 21) packed; with the schedule."""
-    a0, d, w = error_dynamics(vehicle, velocities)
+    trims = vehicle.trim(velocities)
+    a0, d, w = error_dynamics(vehicle, velocities, trims)
     sched = grid_schedule(a0, w, velocities, durations, num_times, squarings)
     checks = [(input_ok(velocities, durations), RESULTS.invalid_input),
               (sched.ok, RESULTS.too_few_squarings)]
+    late = trim_checks(vehicle, a0, trims, durations)
     ok = checks[0][0] & checks[1][0]
     mean0 = jnp.where(ok, mean0, jnp.nan)
     cov0 = jnp.where(ok, cov0, jnp.nan)
 
     def one(m, cov, x, b_first):
         j, f, h, jump = x
-        new, b = mean_step(vehicle, a0, d, velocities, sched, m, j, f, h)
+        new, b = mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h,
+                           cov if statistical else None)
         phi, q = sched.phi[f], sched.q[f]
         if b_first:
             cov = congruence(phi, congruence(b, cov)) + q
@@ -197,30 +221,34 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings):
     _, (means, covs) = jax.lax.scan(pair, (mean0, cov0), xs)
     means = means.reshape((-1, 6))[:events]
     covs = covs.reshape((-1, covs.shape[-1]))[:events]
-    return sched, (a0, d, w), checks, mean0, cov0, means, covs
+    return sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs
 
 
-def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarings):
+def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarings,
+                 statistical=False):
     """One plan: moments on ``linspace(0, T, num_times)``, linearised about the mean.
 
     **Arguments:** ``vehicle`` (unbatched), ``velocities`` (M, 3), ``durations`` (M,),
     ``num_times`` K (static), ``mean0`` (6,), ``cov0`` (6, 6), ``squarings`` (static,
-    doublings for the half-spacing operators).
+    doublings for the half-spacing operators), ``statistical`` (static: the sigma-point
+    linearisation of :func:`mean_step`).
 
     **Returns:** ``(mean (K, 6), cov (K, 6, 6), reference (K, 3), idx (K,),
     result ())``, ``result`` a :class:`RESULTS` code;
     ``idx`` is the maneuver of each time (left limits on boundaries, as in
     :func:`propagate`).
     """
-    sched, _, checks, mean0, cov0, means, covs = _run(vehicle, velocities, durations,
-                                                      num_times, mean0, cov0, squarings)
+    sched, _, checks, late, mean0, cov0, means, covs = _run(
+        vehicle, velocities, durations, num_times, mean0, cov0, squarings, statistical)
     mean = jnp.concatenate([mean0[None], means[sched.place]])
     cov = jnp.concatenate([cov0[None], unpack_sym(covs[sched.place], 6)])
     reference = reference_at(velocities, durations, sched.out_idx, sched.grid)
-    return mean, cov, reference, sched.out_idx, result_code(*checks, *moment_checks(mean, cov))
+    return mean, cov, reference, sched.out_idx, result_code(*checks, *late,
+                                                            *moment_checks(mean, cov))
 
 
-def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, squarings):
+def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, squarings,
+               statistical=False):
     """One plan: moments linearised about the mean at any ``times`` (K,), any order.
 
     The mean path and covariance are stepped on the internal grid
@@ -230,8 +258,8 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
 
     **Returns:** ``(mean (K, 6), cov (K, 6, 6), reference (K, 3), result ())``.
     """
-    sched, (a0, d, w), checks, mean0, cov0, means, covs = _run(
-        vehicle, velocities, durations, num_steps, mean0, cov0, squarings)
+    sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs = _run(
+        vehicle, velocities, durations, num_steps, mean0, cov0, squarings, statistical)
     num = durations.shape[0]
     ends = jnp.cumsum(durations)
     starts = ends - durations
@@ -255,15 +283,16 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
                                          integral=True)
     tables = sched._replace(phi=mm(phi_h, phi_h), g=g_h + mm(phi_h, g_h))
     rows = jnp.arange(times.shape[0])
-    new, b = jax.vmap(lambda m_, j, f, h_: mean_step(
-        vehicle, a0, d, velocities, tables, m_, j, f, h_))(m, idx, rows, h)
+    new, b = jax.vmap(lambda m_, j, f, h_, c_: mean_step(
+        vehicle, trims, a0, d, velocities, tables, m_, j, f, h_,
+        c_ if statistical else None))(m, idx, rows, h, cov)
     cov = flow_cov(phi_h, b, q_h, cov)
     # The heading check covers the whole internal grid, not only the requested times.
     finite, heading = moment_checks(new, cov)
     heading = (heading[0] & jnp.all(jnp.abs(means[:, 5]) < MAX_HEADING_ERROR), heading[1])
     reference = reference_at(velocities, durations, idx, times)
     return new, cov, reference, result_code(
-        *checks, (jnp.all(ok_ops), RESULTS.too_few_squarings), finite, heading)
+        *checks, (jnp.all(ok_ops), RESULTS.too_few_squarings), *late, finite, heading)
 
 
 def input_ok(velocities, durations):

@@ -13,7 +13,9 @@ with no matrix exponential per plan.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -21,13 +23,13 @@ import numpy as np
 
 from . import _checks
 from ._batching import host_squarings
-from ._dynamics import error_dynamics
+from ._dynamics import error_dynamics, hurwitz
 from ._linalg import congruence, mv
 from ._moments import RESULTS, Moments, result_code
 from ._plan import Plan, arc, compose
 from ._propagate import propagate
 from ._transition import transition
-from ._vehicle import Vehicle
+from ._model import check_vehicle
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -36,7 +38,8 @@ class ManeuverLibrary:
 
     **Arguments:**
 
-    - ``vehicle``: an unbatched :class:`Vehicle`.
+    - ``vehicle``: an unbatched :class:`Vehicle` or :class:`VehicleModel` (a model's
+      trims, and scheduled gains, are computed once per trim).
     - ``velocities``: (L, 3) reference velocities ``ν_r`` of the trims.
     - ``durations``: (L,) positive durations in seconds.
 
@@ -44,13 +47,12 @@ class ManeuverLibrary:
     ``Plan(velocities[seq], durations[seq])`` (see :meth:`plan`).
     """
 
-    vehicle: Vehicle
+    vehicle: object
     velocities: jax.Array
     durations: jax.Array
 
     def __post_init__(self):
-        if not isinstance(self.vehicle, Vehicle) or self.vehicle.damping.ndim != 2:
-            raise TypeError("vehicle must be one (unbatched) uncertainty_jax.Vehicle")
+        check_vehicle(self.vehicle, "ManeuverLibrary", unbatched=True)
         vel = _checks.as_float_array(self.velocities, "velocities", (None, 3))
         dur = _checks.as_float_array(self.durations, "durations", (None,))
         if vel.shape[0] == 0:
@@ -66,7 +68,15 @@ class ManeuverLibrary:
         object.__setattr__(self, "velocities", vel)
         object.__setattr__(self, "durations", dur)
         squarings = host_squarings(self.vehicle, vel, dur, dur[:, None])[0]
-        object.__setattr__(self, "_ops", _trim_operators(self.vehicle, vel, dur, squarings))
+        ops = _trim_operators(self.vehicle, vel, dur, squarings)
+        object.__setattr__(self, "_ops", ops)
+        if self.vehicle.checks_trims and _checks.is_concrete(ops["held"]):
+            bad = np.nonzero(~np.asarray(ops["held"]) | ~np.asarray(ops["stable"]))[0]
+            if bad.size:
+                warnings.warn(
+                    f"ManeuverLibrary: VehicleModel {self.vehicle.name!r} cannot hold trims "
+                    f"{bad.tolist()} (or its closed loop is not Hurwitz there); sequences "
+                    "that use them are marked invalid", RuntimeWarning, stacklevel=3)
 
     @property
     def size(self) -> int:
@@ -143,11 +153,14 @@ class ManeuverLibrary:
         return pass_probability(self.vehicle, self.plan(sequences), obstacles, **kwargs)
 
 
+@functools.partial(jax.jit, static_argnames="squarings")
 def _trim_operators(vehicle, velocities, durations, squarings):
-    a0, d, w = error_dynamics(vehicle, velocities)
+    trims = vehicle.trim(velocities)
+    a0, d, w = error_dynamics(vehicle, velocities, trims)
     phi, g, q, ok = transition(a0, d, w, durations, squarings)
     chord = arc(velocities, durations)  # each trim's displacement in its start frame
-    return {"phi": phi, "g": g, "q": q, "chord": chord, "ok": ok}
+    return {"phi": phi, "g": g, "q": q, "chord": chord, "ok": ok, "held": trims.ok,
+            "stable": hurwitz(a0) | (not vehicle.checks_trims)}
 
 
 @jax.jit
@@ -173,6 +186,8 @@ def _compose_final(ops, velocities, seq):
         (mean, cov, pose), _ = jax.lax.scan(step, init, (s, jumps))
         finite = jnp.all(jnp.isfinite(mean)) & jnp.all(jnp.isfinite(jnp.diagonal(cov)))
         result = result_code((jnp.all(ops["ok"][s]), RESULTS.too_few_squarings),
+                             (jnp.all(ops["stable"][s]), RESULTS.unstable),
+                             (jnp.all(ops["held"][s]), RESULTS.trim_infeasible),
                              (finite, RESULTS.nonfinite))
         return mean, cov, pose, result
 

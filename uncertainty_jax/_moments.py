@@ -16,7 +16,8 @@ MOMENT_FIELDS = ["mean", "cov", "reference", "result"]
 class RESULTS(enum.IntEnum):
     """Why a result is invalid; ``Moments.result`` holds one per batch entry, and
     ``Moments.valid`` is ``result == RESULTS.successful``. Where several checks fail the
-    first in this order is reported.
+    first in this order is reported, except that a model's unstable or infeasible trim
+    (a cause) is reported before the non-finite or out-of-range moments it leads to.
 
     - ``successful`` (0).
     - ``invalid_input`` (1): a value that could only be seen at run time (under ``jit``):
@@ -31,7 +32,11 @@ class RESULTS(enum.IntEnum):
       error left ±π/2 somewhere on the internal grid: the vehicle no longer follows its
       reference. Every field is NaN.
     - ``unstable`` (5): (:class:`UncertainMoments`) some parameter node's closed loop is
-      not Hurwitz, so the aggregate variance grows without bound.
+      not Hurwitz, so the aggregate variance grows without bound; (:class:`VehicleModel`)
+      the closed loop is not Hurwitz at some maneuver's trim.
+    - ``trim_infeasible`` (6): (:class:`VehicleModel`) the actuators cannot hold some
+      maneuver's trim: its feedforward leaves the actuated directions unbalanced, or
+      lies outside the model's ``input_limits``.
     """
 
     successful = 0
@@ -40,6 +45,7 @@ class RESULTS(enum.IntEnum):
     nonfinite = 3
     heading_out_of_range = 4
     unstable = 5
+    trim_infeasible = 6
 
 
 def result_code(*checks):

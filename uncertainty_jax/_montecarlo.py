@@ -13,7 +13,8 @@ from . import _checks
 from ._nonlinear import closed_loop_drift
 from ._obstacles import polyline_hits
 from ._plan import Plan, arc, compose, rotation, start_poses
-from ._vehicle import Vehicle
+from ._dynamics import dtype_of
+from ._model import check_vehicle, warn_trims
 
 
 @functools.partial(jax.tree_util.register_dataclass, data_fields=["local", "pose"],
@@ -75,6 +76,7 @@ def _simulate_chunk(vehicle, velocities, pose0, starts, steps, maneuver, step_st
     # A symmetric square root of W_ν: valid for any PSD noise, singular included.
     lam, vec = jnp.linalg.eigh(vehicle.noise)
     root = vec * jnp.sqrt(jnp.maximum(lam, 0.0))
+    trims = vehicle.trim(velocities)
 
     def reference(m, t):
         return velocities[m], compose(pose0[m], arc(velocities[m], t - starts[m]))
@@ -88,9 +90,10 @@ def _simulate_chunk(vehicle, velocities, pose0, starts, steps, maneuver, step_st
             dw = jnp.sqrt(h) * (root @ jax.random.normal(k, (3,), steps.dtype))
             noise = jnp.concatenate([dw, jnp.zeros(3, steps.dtype)])
             # Stochastic Heun (predictor-corrector) for additive noise.
-            f0 = closed_loop_drift(vehicle, nu_r0, pose_r0, x)
+            trim = trims.at(m)
+            f0 = closed_loop_drift(vehicle, trim, nu_r0, pose_r0, x)
             pred = x + h * f0 + noise
-            f1 = closed_loop_drift(vehicle, nu_r1, pose_r1, pred)
+            f1 = closed_loop_drift(vehicle, trim, nu_r1, pose_r1, pred)
             x = x + 0.5 * h * (f0 + f1) + noise
             # Only the states at output times are kept (slot == slots is dropped), so
             # memory is samples × outputs, not samples × steps.
@@ -104,7 +107,7 @@ def _simulate_chunk(vehicle, velocities, pose0, starts, steps, maneuver, step_st
     return jax.vmap(one, in_axes=(0, None))(keys, initial)
 
 
-def simulate(vehicle: Vehicle, plan: Plan, times, key, num_samples: int, dt: float = 0.01,
+def simulate(vehicle, plan: Plan, times, key, num_samples: int, dt: float = 0.01,
              *, chunk_size: int = 4096) -> Samples:
     """Monte Carlo of the **nonlinear** closed loop (1)-(2), (11)-(12), (36), (42).
 
@@ -117,7 +120,9 @@ def simulate(vehicle: Vehicle, plan: Plan, times, key, num_samples: int, dt: flo
 
     **Arguments:**
 
-    - ``vehicle``: an unbatched :class:`Vehicle`; ``plan``: one (unbatched) :class:`Plan`.
+    - ``vehicle``: an unbatched :class:`Vehicle` or :class:`VehicleModel` (its plant
+      ``ν̇ = f(ν, τ; θ)``, with ``τ`` saturated at the model's ``input_limits``);
+      ``plan``: one (unbatched) :class:`Plan`.
     - ``times``: (K,) seconds in [0, plan duration]. On a boundary the local error is taken
       against the maneuver that ends there, as in :func:`propagate`.
     - ``key``: a ``jax.random`` key; ``num_samples`` >= 1; ``dt`` > 0, at most the shortest
@@ -128,8 +133,7 @@ def simulate(vehicle: Vehicle, plan: Plan, times, key, num_samples: int, dt: flo
 
     **Returns:** :class:`Samples` with ``local`` (S, K, 6) and ``pose`` (S, K, 3).
     """
-    if not isinstance(vehicle, Vehicle) or vehicle.damping.ndim != 2:
-        raise TypeError("vehicle must be one (unbatched) uncertainty_jax.Vehicle")
+    check_vehicle(vehicle, "simulate", unbatched=True)
     if not isinstance(plan, Plan) or plan.batch_shape != ():
         raise TypeError("plan must be one (unbatched) uncertainty_jax.Plan")
     if isinstance(num_samples, bool) or not isinstance(num_samples, (int, np.integer)) \
@@ -147,7 +151,8 @@ def simulate(vehicle: Vehicle, plan: Plan, times, key, num_samples: int, dt: flo
             or times.max() > dur.sum() * (1 + 1e-12):
         raise ValueError(f"times must be finite and lie in [0, {dur.sum():.6g}]")
 
-    dtype = jnp.result_type(vehicle.damping, plan.velocities)
+    dtype = dtype_of(vehicle, plan.velocities)
+    warn_trims(vehicle, plan, np.ones((), bool), "simulate")
     vel = jnp.asarray(plan.velocities, dtype)
     steps, maneuver, at = _schedule(dur, times, float(dt))
     starts = np.cumsum(dur) - dur

@@ -13,22 +13,24 @@ import jax.numpy as jnp
 from ._linalg import mv
 
 
-def closed_loop_drift(vehicle, nu_r, pose_r, state):
+def closed_loop_drift(vehicle, trim, nu_r, pose_r, state):
     """Drift of (1)-(2) under controller (11)-(12), (36), (42), in the global frame.
 
-    ``state = [ν, η]`` (6,); ``nu_r`` (3,) and ``pose_r`` (3,) are the reference velocity
-    and pose at that instant. The plant is ``ν̇ = aν + bτ``, ``η̇ = J(ψ)ν`` with the true
-    rotation, and ``τ = −K_ν(ν − ν_r) − K_η0 J(ψ_r)ᵀ(η − η_r) − b̂_inv â ν_r``.
+    ``state = [ν, η]`` (6,); ``trim`` the maneuver's :class:`._dynamics.Trim` (one
+    maneuver: ``trim.at(j)``); ``nu_r`` (3,) and ``pose_r`` (3,) are the reference
+    velocity and pose at that instant. The plant is ``ν̇ = f(ν, τ)`` (``aν + bτ`` for a
+    :class:`Vehicle`), ``η̇ = J(ψ)ν`` with the true rotation, and
+    ``τ = τ_r − K_ν(ν − ν_r) − K_η0 J(ψ_r)ᵀ(η − η_r)``, ``τ_r = −b̂_inv â ν_r`` for a
+    :class:`Vehicle`; a model with ``input_limits`` saturates ``τ`` there.
     """
     nu, eta = state[:3], state[3:]
     # Products as broadcast-reduces (``_linalg.mv``) and rotations written out: under
     # vmap a batched ``@`` of these tiny matrices is one library call per matrix on XLA's
     # CPU backend, and this drift is evaluated at every step of every path or plan.
     e_local = _rotate(-pose_r[2], eta - pose_r)
-    k = vehicle.gains
-    tau = (-mv(k[:, :3], nu - nu_r) - mv(k[:, 3:], e_local)
-           - mv(vehicle.feedforward_inverse, mv(vehicle.model_damping, nu_r)))
-    nu_dot = mv(vehicle.damping, nu) + mv(vehicle.input_matrix, tau)
+    k = trim.gains
+    tau = -mv(k[:, :3], nu - nu_r) - mv(k[:, 3:], e_local) + trim.tau
+    nu_dot = vehicle.body(nu, vehicle.saturate(tau))
     return jnp.concatenate([nu_dot, _rotate(eta[2], nu)])
 
 
@@ -38,7 +40,7 @@ def _rotate(psi, x):
     return jnp.stack([c * x[0] - s * x[1], s * x[0] + c * x[1], x[2]])
 
 
-def local_drift(vehicle, nu_r, e):
+def local_drift(vehicle, trim, nu_r, e):
     """``F`` of ``ė₀ = F(e₀) + w``: the exact (nonlinear) reference-local error dynamics of
     one maneuver, from :func:`closed_loop_drift`.
 
@@ -51,18 +53,19 @@ def local_drift(vehicle, nu_r, e):
     (``η_r = 0``). ``F`` does not depend on time within a maneuver. Its Jacobian at
     ``e₀ = 0`` is the paper's ``A₀`` (27) and ``F(0) = d`` (39), (43).
 
-    **Arguments:** ``vehicle`` (unbatched), ``nu_r`` (3,), ``e`` (6,). **Returns:** (6,).
+    **Arguments:** ``vehicle`` (unbatched), ``trim`` (one maneuver's), ``nu_r`` (3,),
+    ``e`` (6,). **Returns:** (6,).
     """
     zero = jnp.zeros_like(nu_r)
-    f = closed_loop_drift(vehicle, nu_r, zero, jnp.concatenate([nu_r + e[:3], e[3:]]))
+    f = closed_loop_drift(vehicle, trim, nu_r, zero, jnp.concatenate([nu_r + e[:3], e[3:]]))
     eps = e[3:]
     rotating = nu_r[2] * jnp.stack([-eps[1], eps[0], jnp.zeros_like(eps[0])])
     return jnp.concatenate([f[:3], f[3:] - nu_r - rotating])
 
 
-def local_jacobian(vehicle, nu_r, e):
+def local_jacobian(vehicle, trim, nu_r, e):
     """``∂F/∂e₀`` at ``e`` (6, 6), by forward-mode autodiff of :func:`local_drift`."""
-    return jax.jacfwd(local_drift, argnums=2)(vehicle, nu_r, e)
+    return jax.jacfwd(local_drift, argnums=3)(vehicle, trim, nu_r, e)
 
 
 def local_velocity(nu_r, e):

@@ -10,13 +10,13 @@ import numpy as np
 
 from . import _checks
 from ._batching import flat, flat_inputs, grid_squarings, host_squarings, steps_for, time_mode
-from ._dynamics import error_dynamics
+from ._dynamics import dtype_of, error_dynamics, trim_checks
 from ._extended import MEAN_STEP, check_linearization, moments_at
 from ._linalg import congruence, mv, pack_sym, unpack_sym
 from ._moments import RESULTS, Moments, result_code
 from ._plan import Plan, arc, compose, start_poses
 from ._transition import DEFAULT_SQUARINGS, transition
-from ._vehicle import Vehicle
+from ._model import check_vehicle, warn_trims
 
 
 def _take(table, idx):
@@ -38,7 +38,8 @@ def propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings,
     evenly spaced), ``"sorted"`` (non-decreasing) or ``"general"`` (any order).
     """
     s_full, s_step = squarings
-    a0, d, w = error_dynamics(vehicle, velocities)
+    trims = vehicle.trim(velocities)
+    a0, d, w = error_dynamics(vehicle, velocities, trims)
     dtype = a0.dtype
     num = durations.shape[0]
     ends = jnp.cumsum(durations)
@@ -145,7 +146,9 @@ def propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings,
     finite = (jnp.all(jnp.isfinite(mean))
               & jnp.all(jnp.isfinite(jnp.diagonal(cov, axis1=-2, axis2=-1))))
     result = result_code((inputs_ok, RESULTS.invalid_input),
-                         (ops_ok, RESULTS.too_few_squarings), (finite, RESULTS.nonfinite))
+                         (ops_ok, RESULTS.too_few_squarings),
+                         *trim_checks(vehicle, a0, trims, durations),
+                         (finite, RESULTS.nonfinite))
     return Moments(mean, cov, reference, result)
 
 
@@ -157,7 +160,7 @@ def _propagate_flat(vehicle, velocities, durations, times, mean0, cov0, squaring
     return fn(vehicle, velocities, durations, times, mean0, cov0, squarings, mode)
 
 
-def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_cov=None,
+def propagate(vehicle, plan: Plan, times, initial_mean=None, initial_cov=None,
               *, squarings: int | None = None, linearization: str = "reference",
               num_steps: int | None = None) -> Moments:
     """Mean and covariance of the tracking error at ``times``, in closed form.
@@ -178,7 +181,8 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
 
     **Arguments:**
 
-    - ``vehicle``: a :class:`Vehicle` (leading batch axes broadcast with the plan's).
+    - ``vehicle``: a :class:`Vehicle` or :class:`VehicleModel` (leading batch axes
+      broadcast with the plan's).
     - ``plan``: a :class:`Plan`, batch shape ``P``.
     - ``times``: seconds from the plan's start, shape (..., K), broadcast against ``P``;
       any order, each within ``[0, plan duration]``.
@@ -191,8 +195,12 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
     - ``linearization``: ``"reference"`` (default), the paper's closed form above,
       linearised about ``e₀ = 0``; or ``"mean"``, linearised about the nonlinear mean
       path (``ṁ = F(m)``, ``Σ̇ = A(m)Σ + ΣA(m)ᵀ + W``, see ``_extended``), which follows
-      the real vehicle in turns and is what :func:`pass_probability` uses by default.
-    - ``num_steps``: for ``"mean"``, the internal grid ``linspace(0, T, num_steps)`` the
+      the real vehicle in turns and is what :func:`pass_probability` uses by default; or
+      ``"sigma"``, the same with the Jacobian averaged over the unscented points of the
+      current covariance (statistical linearisation, ``E[∂F/∂e]``), for plants whose
+      damping is quadratic (a :class:`VehicleModel` such as :func:`otter`), where the
+      Jacobian at the mean misses the damping that the spread itself brings.
+    - ``num_steps``: for ``"mean"`` and ``"sigma"``, the internal grid ``linspace(0, T, num_steps)`` the
       mean path is stepped on (static). By default steps of at most 0.1 s when the
       durations are concrete, else 301.
 
@@ -203,8 +211,7 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
     Invalid values raise ``ValueError`` here when they are concrete; under a
     transformation they set ``valid = False`` (and NaN) in the result.
     """
-    if not isinstance(vehicle, Vehicle):
-        raise TypeError(f"vehicle must be a uncertainty_jax.Vehicle, got {type(vehicle).__name__}")
+    check_vehicle(vehicle, "propagate")
     if not isinstance(plan, Plan):
         raise TypeError(f"plan must be a uncertainty_jax.Plan, got {type(plan).__name__}")
     times = _checks.as_float_array(times, "times", (None,), batch=True)
@@ -212,9 +219,7 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
     if num_times < 1:
         raise ValueError("times must hold at least one time, got shape "
                          f"{tuple(times.shape)}")
-    dtype = jnp.result_type(vehicle.damping, vehicle.input_matrix, vehicle.gains,
-                            vehicle.noise, vehicle.feedforward_inverse,
-                            vehicle.model_damping, plan.velocities, plan.durations, times)
+    dtype = dtype_of(vehicle, plan.velocities, plan.durations, times)
     if initial_mean is None:
         initial_mean = jnp.zeros((6,), dtype)
     if initial_cov is None:
@@ -225,13 +230,8 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
     _checks.check_finite(mean0, "initial_mean")
     _checks.check_symmetric_psd(cov0, "initial_cov")
 
-    vehicle_batch = tuple(vehicle.damping.shape[:-2])
-    for name in ("input_matrix", "noise", "gains", "feedforward_inverse", "model_damping"):
-        if tuple(getattr(vehicle, name).shape[:-2]) != vehicle_batch:
-            raise ValueError(
-                f"vehicle fields must share one batch shape: damping has {vehicle_batch}, "
-                f"{name} has {tuple(getattr(vehicle, name).shape[:-2])}"
-            )
+    vehicle_batch = vehicle.batch_shape
+    vehicle.check_batch()
     try:
         batch = tuple(np.broadcast_shapes(plan.batch_shape, times.shape[:-1],
                                           mean0.shape[:-1], cov0.shape[:-2], vehicle_batch))
@@ -243,7 +243,7 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
         ) from None
 
     if _checks.is_concrete(times, plan.durations):
-        total = np.asarray(plan.total_duration, np.float64)
+        total = np.asarray(plan.durations, np.float64).sum(-1)
         t = np.asarray(times, np.float64)
         _checks.check_finite(t, "times")
         tol = 8 * float(jnp.finfo(dtype).eps) * np.maximum(total, 1.0)[..., None]
@@ -253,7 +253,7 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
                 f"{t.max():.6g}] for plan durations in [{total.min():.6g}, {total.max():.6g}]"
             )
     check_linearization(linearization)
-    if linearization == "mean":
+    if linearization != "reference":
         num_steps = steps_for(plan, num_steps, MEAN_STEP)
         if squarings is None:
             found = grid_squarings(vehicle, plan, num_steps)
@@ -261,14 +261,16 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
         elif not (isinstance(squarings, int) and squarings >= 0):
             raise ValueError(f"squarings must be a non-negative int or None, got "
                              f"{squarings!r}")
-        return _extended_batched(vehicle, plan.velocities, plan.durations, times, mean0,
-                                 cov0, squarings=int(squarings), batch=batch,
-                                 dtype=jnp.dtype(dtype), num_steps=num_steps)
+        out = _extended_batched(vehicle, plan.velocities, plan.durations, times, mean0,
+                                cov0, squarings=int(squarings), batch=batch,
+                                dtype=jnp.dtype(dtype), num_steps=num_steps,
+                                statistical=linearization == "sigma")
+        warn_trims(vehicle, plan, out.result != RESULTS.successful, "propagate")
+        return out
     mode = time_mode(times)
     if squarings is None:
-        leaves = (vehicle.damping, vehicle.input_matrix, vehicle.gains, plan.velocities,
-                  plan.durations, times)
-        if _checks.is_concrete(*leaves):
+        if _checks.is_concrete(*jax.tree.leaves(vehicle), plan.velocities, plan.durations,
+                               times):
             squarings = host_squarings(vehicle, plan.velocities, plan.durations, times)
         else:
             squarings = (DEFAULT_SQUARINGS, DEFAULT_SQUARINGS)
@@ -277,21 +279,24 @@ def propagate(vehicle: Vehicle, plan: Plan, times, initial_mean=None, initial_co
     else:
         raise ValueError(f"squarings must be a non-negative int or None, got {squarings!r}")
 
-    return _propagate_batched(vehicle, plan.velocities, plan.durations, times, mean0, cov0,
-                              squarings=squarings, batch=batch, dtype=jnp.dtype(dtype),
-                              mode=mode)
+    out = _propagate_batched(vehicle, plan.velocities, plan.durations, times, mean0, cov0,
+                             squarings=squarings, batch=batch, dtype=jnp.dtype(dtype),
+                             mode=mode)
+    warn_trims(vehicle, plan, out.result != RESULTS.successful, "propagate")
+    return out
 
 
-@functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "num_steps"))
+@functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "num_steps",
+                                             "statistical"))
 def _extended_batched(vehicle, velocities, durations, times, mean0, cov0, *, squarings,
-                      batch, dtype, num_steps):
+                      batch, dtype, num_steps, statistical=False):
     """:func:`_extended.moments_at` over the flattened batch, as one program."""
     vehicle, vehicle_batched, vel, dur, mean0, cov0 = flat_inputs(
         vehicle, velocities, durations, mean0, cov0, batch, dtype)
     flat_times = flat(times, times.shape[-1:], batch, dtype)
     in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, 0)
     mean, cov, reference, result = jax.vmap(
-        lambda *a: moments_at(*a, num_steps, squarings), in_axes=in_axes)(
+        lambda *a: moments_at(*a, num_steps, squarings, statistical), in_axes=in_axes)(
         vehicle, vel, dur, flat_times, mean0, cov0)
     # Invalid runs are NaN throughout.
     ok = result == RESULTS.successful

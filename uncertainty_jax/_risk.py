@@ -25,7 +25,8 @@ from ._obstacles import cast_obstacles, check_obstacles
 from ._plan import Plan
 from ._propagate import propagate_one
 from ._transition import DEFAULT_SQUARINGS
-from ._vehicle import Vehicle
+from ._dynamics import dtype_of
+from ._model import check_vehicle, warn_trims
 
 
 def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure,
@@ -55,10 +56,11 @@ def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings,
               estimator, log_failure, linearization):
     """One plan: the moments on the risk grid, then :func:`_risk_one`."""
     times, nu_r, weights = _grid_inputs(velocities, durations, num_times)
-    about_mean = linearization == "mean"
+    about_mean = linearization != "reference"
     if about_mean:
         mean, cov, reference, idx, result = grid_moments(vehicle, velocities, durations,
-                                                         num_times, mean0, cov0, squarings[1])
+                                                         num_times, mean0, cov0, squarings[1],
+                                                         linearization == "sigma")
         nu_r = velocities[idx]  # the maneuvers the moments were stepped in
     else:
         moments = propagate_one(vehicle, velocities, durations, times, mean0, cov0,
@@ -127,7 +129,7 @@ def pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squa
     return risk.reshape(batch)
 
 
-def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
+def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
                      num_times: int = 301, initial_mean=None, initial_cov=None,
                      log_failure: bool = False, chunk_size: int = 4096,
                      progress: bool | None = None, linearization: str = "mean"):
@@ -146,7 +148,8 @@ def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str 
 
     **Arguments:**
 
-    - ``vehicle``: a :class:`Vehicle` (its batch axes broadcast with the plan's).
+    - ``vehicle``: a :class:`Vehicle` or :class:`VehicleModel` (its batch axes broadcast
+      with the plan's).
     - ``plan``: a :class:`Plan`, batch shape ``P``. The reference starts at the origin.
     - ``obstacles``: a list of :class:`Obstacle` (:class:`Segment`, :class:`Polygon`,
       :class:`Circle`; global frame).
@@ -160,15 +163,15 @@ def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str 
       ``chunk_size · num_times`` kB). Under ``jit`` the whole batch is one program.
     - ``progress``: show a tqdm bar over the chunks; by default only when there are 8 or
       more of them.
-    - ``linearization``: ``"mean"`` or ``"reference"``, as above.
+    - ``linearization``: ``"mean"``, ``"sigma"`` (see :func:`propagate`) or
+      ``"reference"``, as above.
 
     **Returns:** ``P_pass`` of shape ``P`` (NaN where the moments are invalid, including
     a mean heading error past ±π/2 under ``"mean"``). A start
     inside a polygon gives 0. Differentiable with respect to the plan (velocities and
     durations), the vehicle and the obstacles; jittable and vmappable.
     """
-    if not isinstance(vehicle, Vehicle):
-        raise TypeError(f"vehicle must be a uncertainty_jax.Vehicle, got {type(vehicle).__name__}")
+    check_vehicle(vehicle, "pass_probability")
     if not isinstance(plan, Plan):
         raise TypeError(f"plan must be a uncertainty_jax.Plan, got {type(plan).__name__}")
     obstacles = check_obstacles(obstacles)
@@ -177,15 +180,15 @@ def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str 
     if isinstance(num_times, bool) or not isinstance(num_times, (int, np.integer)) \
             or num_times < 3:
         raise ValueError(f"num_times must be an int >= 3, got {num_times!r}")
-    dtype = jnp.result_type(vehicle.damping, vehicle.gains, plan.velocities, plan.durations,
-                            *[leaf for ob in obstacles for leaf in jax.tree.leaves(ob)])
+    dtype = dtype_of(vehicle, plan.velocities, plan.durations,
+                     *[leaf for ob in obstacles for leaf in jax.tree.leaves(ob)])
     mean0 = jnp.zeros((6,), dtype) if initial_mean is None else initial_mean
     cov0 = jnp.zeros((6, 6), dtype) if initial_cov is None else initial_cov
     mean0 = _checks.as_float_array(mean0, "initial_mean", (6,), batch=True)
     cov0 = _checks.as_float_array(cov0, "initial_cov", (6, 6), batch=True)
     _checks.check_finite(mean0, "initial_mean")
     _checks.check_symmetric_psd(cov0, "initial_cov")
-    vehicle_batch = tuple(vehicle.damping.shape[:-2])
+    vehicle_batch = vehicle.batch_shape
     try:
         batch = tuple(np.broadcast_shapes(plan.batch_shape, mean0.shape[:-1],
                                           cov0.shape[:-2], vehicle_batch))
@@ -194,7 +197,7 @@ def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str 
                          f"initial_mean {tuple(mean0.shape[:-1])}, initial_cov "
                          f"{tuple(cov0.shape[:-2])}, vehicle {vehicle_batch}") from None
     if _checks.is_concrete(plan.durations):
-        total = np.asarray(plan.total_duration, np.float64)
+        total = np.asarray(plan.durations, np.float64).sum(-1)
         if np.any(total <= 0):
             raise ValueError("every plan needs a positive total duration")
     squarings = grid_squarings(vehicle, plan, num_times) or (DEFAULT_SQUARINGS,
@@ -209,17 +212,21 @@ def pass_probability(vehicle: Vehicle, plan: Plan, obstacles, *, estimator: str 
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
     leaves = (plan.velocities, plan.durations, mean0, cov0) + tuple(jax.tree.leaves(vehicle))
     if size <= chunk_size or not _checks.is_concrete(*leaves):
-        return pass_batched(vehicle, plan.velocities, plan.durations, mean0, cov0,
-                             obstacles, batch=batch, **kwargs)
-    return _pass_chunked(vehicle, plan, mean0, cov0, obstacles, batch, int(chunk_size),
-                         progress, kwargs)
+        out = pass_batched(vehicle, plan.velocities, plan.durations, mean0, cov0,
+                           obstacles, batch=batch, **kwargs)
+    else:
+        out = _pass_chunked(vehicle, plan, mean0, cov0, obstacles, batch, int(chunk_size),
+                            progress, kwargs)
+    warn_trims(vehicle, plan, ~jnp.isfinite(out), "pass_probability")
+    return out
 
 
 def _pass_chunked(vehicle, plan, mean0, cov0, obstacles, batch, chunk, progress, kwargs):
     """The batch, flattened, in chunks of ``chunk`` plans (the last one padded, so that
     one compiled program serves all); results gathered on the host."""
     size = int(np.prod(batch, dtype=np.int64))
-    vehicle_batched = vehicle.damping.ndim > 2
+    core = len(vehicle.batch_shape)
+    vehicle_batched = core > 0
 
     def flat(x, tail):
         return np.broadcast_to(np.asarray(x), batch + tail).reshape((size,) + tail)
@@ -229,7 +236,7 @@ def _pass_chunked(vehicle, plan, mean0, cov0, obstacles, batch, chunk, progress,
              flat(cov0, (6, 6))]
     if vehicle_batched:
         vleaves, vdef = jax.tree.flatten(vehicle)
-        vparts = [flat(x, x.shape[-2:]) for x in vleaves]
+        vparts = [flat(x, x.shape[core:]) for x in vleaves]
     count = -(-size // chunk)
     out = np.empty((size,), np.dtype(kwargs["dtype"]))
     show = count >= 8 if progress is None else bool(progress)
@@ -270,7 +277,7 @@ def pass_probability_from_moments(moments, plan: Plan, obstacles, *, estimator="
     return _risk_one_jit(mean, jnp.asarray(moments.cov, dtype),
                          jnp.asarray(moments.reference, dtype), nu_r, weights, obstacles,
                          estimator=estimator, log_failure=False,
-                         about_mean=linearization == "mean")
+                         about_mean=linearization != "reference")
 
 
 _risk_one_jit = jax.jit(_risk_one, static_argnames=("estimator", "log_failure",

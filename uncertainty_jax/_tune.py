@@ -29,7 +29,8 @@ from ._batching import host_squarings, with_progress
 from ._obstacles import cast_obstacles, check_obstacles
 from ._plan import Plan, arc, compose, start_poses
 from ._risk import pass_batched
-from ._vehicle import Vehicle
+from ._dynamics import dtype_of
+from ._model import check_vehicle
 
 #: Slack on the constraints when a result is called feasible: P_pass may fall short of
 #: ``min_pass`` by this much, the goal distance may exceed its tolerance by this fraction.
@@ -85,7 +86,7 @@ def _evaluate(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, log_allowe
     return f, g_f, c, jac, lf, _end_pose(*_unpack(z, lo, hi, sway))
 
 
-def tune_plan(vehicle: Vehicle, plan: Plan, obstacles, goal, goal_tolerance: float,
+def tune_plan(vehicle, plan: Plan, obstacles, goal, goal_tolerance: float,
               min_pass: float, *, goal_heading=None, heading_tolerance: float = 0.1,
               speed_bounds=(0.05, 0.5), yaw_rate_bounds=(-0.4, 0.4),
               duration_bounds=(0.5, 30.0), steps: int = 300, num_times: int = 151,
@@ -110,7 +111,7 @@ def tune_plan(vehicle: Vehicle, plan: Plan, obstacles, goal, goal_tolerance: flo
     return Plan(plans.velocities[0], plans.durations[0]), one
 
 
-def tune_plans(vehicle: Vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
+def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
                min_pass: float, *, goal_heading=None, heading_tolerance: float = 0.1,
                speed_bounds=(0.05, 0.5), yaw_rate_bounds=(-0.4, 0.4),
                duration_bounds=(0.5, 30.0), steps: int = 300, num_times: int = 151,
@@ -120,7 +121,7 @@ def tune_plans(vehicle: Vehicle, plans: Plan, obstacles, goal, goal_tolerance: f
 
     **Arguments:**
 
-    - ``vehicle``: one (unbatched) :class:`Vehicle`.
+    - ``vehicle``: one (unbatched) :class:`Vehicle` or :class:`VehicleModel`.
     - ``plans``: a :class:`Plan` of batch shape ``(B,)``, the starts (e.g. the top-k of a
       :class:`ManeuverLibrary` evaluation), all with the same number of maneuvers.
     - ``obstacles``: a list of :class:`Obstacle`; ``goal`` (2,) metres;
@@ -152,8 +153,7 @@ def tune_plans(vehicle: Vehicle, plans: Plan, obstacles, goal, goal_tolerance: f
     """
     from scipy.optimize import minimize
 
-    if not isinstance(vehicle, Vehicle) or vehicle.damping.ndim != 2:
-        raise TypeError("vehicle must be one (unbatched) uncertainty_jax.Vehicle")
+    check_vehicle(vehicle, "tune_plans", unbatched=True)
     if not isinstance(plans, Plan) or len(plans.batch_shape) != 1 or plans.batch_shape[0] < 1:
         raise TypeError("plans must be an uncertainty_jax.Plan of batch shape (B,), B >= 1")
     obstacles = check_obstacles(obstacles)
@@ -189,7 +189,7 @@ def tune_plans(vehicle: Vehicle, plans: Plan, obstacles, goal, goal_tolerance: f
             or num_times < 3:
         raise ValueError(f"num_times must be an int >= 3, got {num_times!r}")
 
-    dtype = jnp.result_type(vehicle.damping, plans.velocities)
+    dtype = dtype_of(vehicle, plans.velocities)
     vel0 = np.asarray(plans.velocities, np.float64)
     dur0 = np.asarray(plans.durations, np.float64)
     count, m = dur0.shape

@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._dynamics import error_dynamics
-from ._linalg import mm
+from ._dynamics import error_dynamics, hurwitz
 from ._moments import MOMENT_FIELDS, RESULTS, Moments, first_failure
 from ._propagate import propagate
+from ._model import VehicleModel
 from ._vehicle import Vehicle
 
 @functools.partial(jax.tree_util.register_dataclass,
@@ -43,46 +43,21 @@ def _total(weights, mean, cov):
 
 
 def _hurwitz(vehicle, velocities):
-    """True where every maneuver's A₀ is Hurwitz.
-
-    Without an eigensolver (JAX has one on CPU only): the characteristic polynomial by
-    Faddeev–LeVerrier, then the Routh–Hurwitz test (all first-column entries positive).
-    Marginal cases (a zero in the first column) count as not stable.
-    """
+    """True where every maneuver's A₀ is Hurwitz (see :func:`._dynamics.hurwitz`)."""
     a0, _, _ = error_dynamics(vehicle, velocities)
-    n = a0.shape[-1]
-    eye = jnp.eye(n, dtype=a0.dtype)
-    coeffs = [jnp.ones(a0.shape[:-2], a0.dtype)]  # monic: s^n + c1 s^(n-1) + ...
-    m = jnp.zeros_like(a0)
-    for k in range(1, n + 1):
-        m = mm(a0, m) + coeffs[-1][..., None, None] * eye
-        coeffs.append(-jnp.trace(mm(a0, m), axis1=-2, axis2=-1) / k)
-    # Routh array, row by row; each row keeps its length by zero padding.
-    top = coeffs[0::2]
-    low = coeffs[1::2] + [jnp.zeros_like(coeffs[0])] * (len(coeffs[0::2]) - len(coeffs[1::2]))
-    ok = jnp.ones(a0.shape[:-2], bool)
-    rows = [top, low]
-    for _ in range(n - 1):
-        r0, r1 = rows[-2], rows[-1]
-        ok = ok & (r1[0] > 0)
-        safe = jnp.where(r1[0] > 0, r1[0], 1.0)
-        nxt = [(r1[0] * r0[j + 1] - r0[0] * r1[j + 1]) / safe for j in range(len(r0) - 1)]
-        rows.append(nxt + [jnp.zeros_like(coeffs[0])])
-    ok = ok & (rows[-1][0] > 0) & (rows[0][0] > 0)
-    ok = ok & jnp.all(jnp.stack([jnp.isfinite(c) for c in coeffs]), axis=0)
-    return jnp.all(ok, axis=-1)
+    return jnp.all(hurwitz(a0), axis=-1)
 
 
 @functools.lru_cache(maxsize=64)
 def _vehicles_for(make_vehicle, dim, dtype):
     """One checked, compiled, vmapped ``make_vehicle`` per function object and node type."""
     shape = jax.eval_shape(make_vehicle, jax.ShapeDtypeStruct((dim,), dtype))
-    if not isinstance(shape, Vehicle):
-        raise TypeError("make_vehicle must return a uncertainty_jax.Vehicle, got "
-                        f"{type(shape).__name__}")
-    if shape.damping.ndim != 2:
-        raise ValueError("make_vehicle must return an unbatched Vehicle (damping (3, 3)), "
-                         f"got damping of shape {shape.damping.shape}")
+    if not isinstance(shape, (Vehicle, VehicleModel)):
+        raise TypeError("make_vehicle must return a uncertainty_jax.Vehicle or "
+                        f"VehicleModel, got {type(shape).__name__}")
+    if shape.batch_shape:
+        raise ValueError("make_vehicle must return an unbatched vehicle (noise (3, 3)), "
+                         f"got batch shape {shape.batch_shape}")
     return jax.jit(jax.vmap(make_vehicle))
 
 

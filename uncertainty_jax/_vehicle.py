@@ -7,8 +7,11 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _checks
+from ._dynamics import Trim
+from ._linalg import mv
 from ._lqr import design_gains
 
 _FIELDS = ["damping", "input_matrix", "noise", "gains", "feedforward_inverse", "model_damping"]
@@ -69,10 +72,54 @@ class Vehicle:
             _checks.check_finite(value, name)
         _checks.check_symmetric_psd(fields["noise"], "noise")
 
+    #: The linear plant needs no per-trim checks (see :func:`._dynamics.trim_checks`).
+    checks_trims = False
+
     @property
     def num_inputs(self) -> int:
         """m, the number of control inputs."""
         return self.input_matrix.shape[-1]
+
+    @property
+    def batch_shape(self) -> tuple:
+        """The leading (batch) axes of the fields, e.g. one vehicle per quadrature node."""
+        return tuple(self.damping.shape[:-2])
+
+    def check_batch(self):
+        """Raise ``ValueError`` unless every field has the same batch axes."""
+        batch = self.batch_shape
+        for name in ("input_matrix", "noise", "gains", "feedforward_inverse", "model_damping"):
+            if tuple(getattr(self, name).shape[:-2]) != batch:
+                raise ValueError(
+                    f"vehicle fields must share one batch shape: damping has {batch}, "
+                    f"{name} has {tuple(getattr(self, name).shape[:-2])}")
+
+    def body(self, nu, tau):
+        """The plant's body dynamics without noise, ``ν̇ = a ν + b τ`` (1)."""
+        return mv(self.damping, nu) + mv(self.input_matrix, tau)
+
+    def feedback_bound(self, velocities) -> float:
+        """Host bound on the column sums of the feedback rows ``[a − bK_ν, −bK_η0]`` of
+        ``A₀`` (concrete values; the same at every trim): sizes the matrix exponentials."""
+        k = np.asarray(self.gains, np.float64)
+        b = np.asarray(self.input_matrix, np.float64)
+        a = np.asarray(self.damping, np.float64)
+        top = np.concatenate([a - b @ k[..., :, :3], -b @ k[..., :, 3:]], axis=-1)
+        return float(np.max(np.abs(top).sum(-2), initial=0.0))
+
+    def saturate(self, tau):
+        """The actuators' limits on ``τ``: none for the linear plant."""
+        return tau
+
+    def trim(self, velocities) -> Trim:
+        """The closed loop at the trims ``velocities`` (..., 3) (unbatched vehicle):
+        feedforward ``τ_r = −b̂_inv â ν_r`` (36), (42), the fixed gains, ``(a, b)`` and the
+        forcing ``(a − b b̂_inv â) ν_r`` (39), (43); see :class:`._dynamics.Trim`."""
+        b_inv, a_hat = self.feedforward_inverse, self.model_damping
+        tau = -mv(b_inv, mv(a_hat, velocities))
+        mismatch = self.damping - self.input_matrix @ (b_inv @ a_hat)
+        return Trim(tau, self.gains, self.damping, self.input_matrix,
+                    velocities @ mismatch.T, jnp.ones(velocities.shape[:-1], bool))
 
 
 def towing_tank(noise=None) -> Vehicle:
