@@ -115,6 +115,7 @@ def test_scheduled_gains_are_python_controls_lqr_at_each_trim():
     np.testing.assert_allclose(uj.otter().gains, trims.gains[0], rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_model_is_jittable_vmappable_and_differentiable_in_plan_and_parameters():
     model = uj.otter()
     # A wall tangent to the outside of the turn, where the mean path swings out 0.68 m.
@@ -155,8 +156,8 @@ def test_float32_model():
     model = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), uj.otter())
     plan = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), TURN)
     times = jnp.linspace(0, 50, 11, dtype=jnp.float32)
-    ref = uj.propagate(uj.otter(), TURN, times, linearization="sigma")
-    for lin in ("reference", "sigma"):
+    ref = uj.propagate(uj.otter(), TURN, times, linearization="mean")
+    for lin in ("reference", "mean"):
         m = uj.propagate(model, plan, times, linearization=lin)
         assert m.cov.dtype == jnp.float32 and np.all(m.valid)
     np.testing.assert_allclose(m.cov[1:, 4, 4], ref.cov[1:, 4, 4], rtol=2e-3)
@@ -213,6 +214,7 @@ def test_trims_the_actuators_cannot_hold_are_reported():
         assert bool(uj.propagate(model, TURN, jnp.array([50.0])).valid)
 
 
+@pytest.mark.slow
 def test_every_public_function_takes_a_model():
     model = uj.otter()
     wall = [uj.Segment([10.0, 8.0], [60.0, 8.0])]
