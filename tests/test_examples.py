@@ -120,6 +120,19 @@ def test_fidelity_benchmark_quick(tmp_path):
 
 
 @pytest.mark.slow
+def test_vehicle_models_benchmark_quick(tmp_path):
+    data = _run_quick(tmp_path, "vehicle_models")
+    rows = data["fidelity"]["default noise"]["linearizations"]
+    # Even at 2000 paths the sigma-point propagation is the closest to the nonlinear
+    # paths, and the paper's linearisation about the reference the farthest.
+    errs = [rows[k]["std_rel_error_max"] for k in ("sigma", "mean", "reference")]
+    assert errs == sorted(errs) and errs[0] < 0.06
+    assert rows["sigma"]["mean_error_max_m"] < 0.005 < rows["reference"]["mean_error_max_m"]
+    assert set(data["cost"]) == {"tank", "otter_fixed", "otter_scheduled"}
+    assert all(v["us_per_plan"] > 0 for v in data["cost"].values())
+
+
+@pytest.mark.slow
 def test_planner_benchmark_quick(tmp_path):
     data = _run_quick(tmp_path, "planner")
     assert data["library"]["max_rel_diff"] < 1e-9
