@@ -222,10 +222,13 @@ def local_drift_np(vehicle, vel, e):
     return np.concatenate([a @ nu + b @ tau, pos, [e[2]]])
 
 
-def ekf_ode_moments(vehicle, velocities, durations, times, rtol=1e-10, atol=1e-14):
+def ekf_ode_moments(vehicle, velocities, durations, times, rtol=1e-10, atol=1e-14,
+                    sigma=False):
     """The extended (mean-path) moment ODEs integrated with solve_ivp: ṁ = F(m),
     Σ̇ = A(m)Σ + ΣA(m)ᵀ + W with A by central differences of :func:`local_drift_np`,
-    maneuver by maneuver with (44)-(45). ``times`` sorted. Returns mean (K, 6), cov."""
+    maneuver by maneuver with (44)-(45). With ``sigma``, A is the average of those
+    Jacobians over the 12 points ``m ± √(6 λᵢ) vᵢ`` on Σ's principal axes. ``times``
+    sorted. Returns mean (K, 6), cov."""
     w = np.zeros((6, 6))
     w[:3, :3] = np.asarray(vehicle.noise)
     velocities = np.asarray(velocities, float)
@@ -243,7 +246,12 @@ def ekf_ode_moments(vehicle, velocities, durations, times, rtol=1e-10, atol=1e-1
 
         def rhs(t, y, vel=vel, jac=jac):
             e, s = y[:6], y[6:].reshape(6, 6)
-            a = jac(e)
+            if sigma:
+                lam, vec = np.linalg.eigh(0.5 * (s + s.T))
+                root = (vec * np.sqrt(6 * np.maximum(lam, 0.0))).T
+                a = np.mean([jac(p) for p in np.concatenate([e + root, e - root])], 0)
+            else:
+                a = jac(e)
             return np.concatenate([local_drift_np(vehicle, vel, e),
                                    (a @ s + s @ a.T + w).ravel()])
 

@@ -164,3 +164,21 @@ def test_pass_probability_follows_the_nonlinear_plant(tank, paper):
     p_ref = float(uj.pass_probability(tank, paper, [wall], linearization="reference"))
     assert abs(p - frac) < 0.01 + 3 * se, (p, frac, se)
     assert frac - p_ref > 0.03
+
+
+def test_sigma_points_match_their_moment_odes_integrated_independently(tank, paper):
+    """``linearization="sigma"`` against solve_ivp on ṁ = F(m), Σ̇ = ĀΣ + ΣĀᵀ + W with Ā
+    the numpy average of central-difference Jacobians over the unscented points of Σ;
+    and it differs from ``"mean"`` by more than that (the comparison can fail)."""
+    times = np.linspace(0.0, 30.0, 31)
+    ref_m, ref_c = ekf_ode_moments(tank, paper.velocities, paper.durations, times,
+                                   rtol=1e-8, atol=1e-12, sigma=True)
+    out = uj.propagate(tank, paper, times, linearization="sigma")
+    mean = uj.propagate(tank, paper, times, linearization="mean")
+    assert bool(out.valid)
+    np.testing.assert_allclose(out.mean, ref_m, atol=1e-4)
+    idx = [3, 4, 5]
+    std, ref_std = np.sqrt(out.cov[1:, idx, idx]), np.sqrt(ref_c[1:, idx, idx])
+    np.testing.assert_allclose(std, ref_std, rtol=1e-3)
+    gap = np.max(np.abs(np.sqrt(mean.cov[1:, idx, idx]) / ref_std - 1))
+    assert gap > 1e-2, gap

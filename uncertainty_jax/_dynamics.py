@@ -120,11 +120,11 @@ def hurwitz(a0):
 
 def trim_checks(vehicle, a0, trim, durations):
     """The result checks that a vehicle's trims add, as ``(ok, RESULTS member)`` pairs
-    (placed before the moments' own checks: they are the cause)
     over one plan's maneuvers (zero-duration padding is exempt): none for the linear
     :class:`Vehicle` (whose stability :func:`propagate_uncertain` checks per node), the
-    trim's feasibility and the closed loop's stability for a :class:`VehicleModel`."""
-    if not getattr(vehicle, "checks_trims", False):
+    closed loop's stability and the trim's feasibility for a :class:`VehicleModel`.
+    Callers place them before the moments' own checks: they are the cause."""
+    if not vehicle.checks_trims:
         return []
     used = durations > 0
     return [(jnp.all(hurwitz(a0) | ~used), RESULTS.unstable),

@@ -160,7 +160,7 @@ def _trim_operators(vehicle, velocities, durations, squarings):
     phi, g, q, ok = transition(a0, d, w, durations, squarings)
     chord = arc(velocities, durations)  # each trim's displacement in its start frame
     return {"phi": phi, "g": g, "q": q, "chord": chord, "ok": ok, "held": trims.ok,
-            "stable": hurwitz(a0) | (not vehicle.checks_trims)}
+            "stable": hurwitz(a0) if vehicle.checks_trims else jnp.ones_like(trims.ok)}
 
 
 @jax.jit

@@ -36,6 +36,7 @@ from . import _checks
 from ._dynamics import Trim, error_dynamics, hurwitz
 from ._linalg import mv
 from ._lqr import local_open_loop, solve_care
+from ._vehicle import Vehicle
 
 #: Gauss–Newton steps of the trim's least squares (one is exact for an affine ``f``).
 TRIM_STEPS = 4
@@ -284,14 +285,18 @@ def _feedback_bound(model, velocities):
 def check_vehicle(vehicle, where, *, unbatched=False):
     """Raise ``TypeError`` unless ``vehicle`` is a :class:`Vehicle` or a
     :class:`VehicleModel` (unbatched where asked)."""
-    from ._vehicle import Vehicle
-
     if not isinstance(vehicle, (Vehicle, VehicleModel)):
         raise TypeError(f"{where}: vehicle must be a uncertainty_jax.Vehicle or "
                         f"VehicleModel, got {type(vehicle).__name__}")
     if unbatched and vehicle.batch_shape:
         raise TypeError(f"{where}: vehicle must be one (unbatched) Vehicle or "
                         f"VehicleModel, got batch shape {vehicle.batch_shape}")
+
+
+@jax.jit
+def trim_jit(model, velocities):
+    """``model.trim(velocities)`` as one compiled program (for host-side callers)."""
+    return model.trim(velocities)
 
 
 @jax.jit
@@ -303,10 +308,12 @@ def _trim_report(model, velocities):
 
 def warn_trims(vehicle, plan, failed, where):
     """Warn, naming the plan and maneuver, where a model's trim cannot be held or its
-    closed loop is not Hurwitz, among the plans marked ``failed`` (host, concrete values
-    only; the result codes say the same under ``jit``)."""
+    closed loop is not Hurwitz, among the plans that ``failed()`` marks (host, concrete
+    values only; the result codes say the same under ``jit``). ``failed`` is called only
+    for a model, so that a linear :class:`Vehicle` pays nothing."""
     if not vehicle.checks_trims or vehicle.batch_shape:
         return
+    failed = failed()
     leaves = (failed, plan.velocities, plan.durations, *jax.tree.leaves(vehicle))
     if not _checks.is_concrete(*leaves):
         return

@@ -152,7 +152,7 @@ def simulate(vehicle, plan: Plan, times, key, num_samples: int, dt: float = 0.01
         raise ValueError(f"times must be finite and lie in [0, {dur.sum():.6g}]")
 
     dtype = dtype_of(vehicle, plan.velocities)
-    warn_trims(vehicle, plan, np.ones((), bool), "simulate")
+    warn_trims(vehicle, plan, lambda: np.ones((), bool), "simulate")
     vel = jnp.asarray(plan.velocities, dtype)
     steps, maneuver, at = _schedule(dur, times, float(dt))
     starts = np.cumsum(dur) - dur

@@ -25,7 +25,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ._model import VehicleModel
+from ._model import VehicleModel, trim_jit
 
 #: Gravity (m/s²) and water density (kg/m³) of [PVS] ``otter.py``.
 _G, _RHO = 9.81, 1025.0
@@ -161,7 +161,8 @@ def otter(noise=None, *, scheduled: bool = False, Q=None, R=None,
                          input_limits=limits, name="otter")
     if scheduled:
         return model
-    # The scheduled design at the design trim is the fixed gain.
-    gains = model.trim(jnp.asarray([design_speed, 0.0, 0.0], params["mass"].dtype)).gains
+    # The scheduled design at the design trim is the fixed gain (compiled: eagerly, the
+    # Riccati iteration alone takes seconds of op-by-op dispatch).
+    gains = trim_jit(model, jnp.asarray([design_speed, 0.0, 0.0], params["mass"].dtype)).gains
     return VehicleModel(otter_dynamics, params, noise, 2, actuated=(0, 2), gains=gains,
                         Q=q, R=r, input_limits=limits, name="otter")

@@ -265,7 +265,7 @@ def propagate(vehicle, plan: Plan, times, initial_mean=None, initial_cov=None,
                                 cov0, squarings=int(squarings), batch=batch,
                                 dtype=jnp.dtype(dtype), num_steps=num_steps,
                                 statistical=linearization == "sigma")
-        warn_trims(vehicle, plan, out.result != RESULTS.successful, "propagate")
+        warn_trims(vehicle, plan, lambda: out.result != RESULTS.successful, "propagate")
         return out
     mode = time_mode(times)
     if squarings is None:
@@ -282,7 +282,7 @@ def propagate(vehicle, plan: Plan, times, initial_mean=None, initial_cov=None,
     out = _propagate_batched(vehicle, plan.velocities, plan.durations, times, mean0, cov0,
                              squarings=squarings, batch=batch, dtype=jnp.dtype(dtype),
                              mode=mode)
-    warn_trims(vehicle, plan, out.result != RESULTS.successful, "propagate")
+    warn_trims(vehicle, plan, lambda: out.result != RESULTS.successful, "propagate")
     return out
 
 

@@ -217,7 +217,7 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
     else:
         out = _pass_chunked(vehicle, plan, mean0, cov0, obstacles, batch, int(chunk_size),
                             progress, kwargs)
-    warn_trims(vehicle, plan, ~jnp.isfinite(out), "pass_probability")
+    warn_trims(vehicle, plan, lambda: ~jnp.isfinite(out), "pass_probability")
     return out
 
 
