@@ -13,8 +13,14 @@ Writes ``benchmarks/results/vehicle_models.json``:
   P_pass of a wall along the outside of the turn against the paths' pass fraction (with
   its standard error); at the default noise and at ten times it.
 - ``cost``: final-time ``propagate`` per plan on the same random batch of 4-maneuver
-  plans, for the towing tank (linear ``Vehicle``), the Otter with fixed gains and with
-  per-trim (scheduled) gains, interleaved, as medians; and the ratios to the tank.
+  plans, for the towing tank (linear ``Vehicle``), the Otter with fixed gains, with
+  gains designed exactly per trim (``scheduled=True``) and with gains interpolated from a
+  table designed once per model (``scheduled="table"``), interleaved, as medians; and the
+  ratios to the tank.
+- ``gain_table``: the table's design time (first, compiling, and again), its gains
+  against the exact per-trim design on the cost batch's trims, and on the turn: the
+  cross-track std of the table-scheduled Otter against the exactly scheduled one, and
+  against 2·10⁴ nonlinear paths of itself (``sigma``).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import argparse
 import json
 import os
 import sys
+import time
 
 import numpy as np
 
@@ -42,6 +49,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     jax, jnp, dtype = setup_jax("float64")
     import uncertainty_jax as uj
+    from uncertainty_jax import _model as uj_model
 
     paths = 2000 if args.quick else args.paths
     batch = 64 if args.quick else args.batch
@@ -84,19 +92,43 @@ def main(argv=None):
 
     tank_plans, otter_plans = plans(0.3, 0.3), plans(1.5, 0.2)
     tank, fixed, scheduled = uj.towing_tank(), uj.otter(), uj.otter(scheduled=True)
+    start = time.perf_counter()
+    table = uj.otter(scheduled="table")
+    first = time.perf_counter() - start
+    start = time.perf_counter()
+    uj.otter(scheduled="table")
+    again = time.perf_counter() - start
     t_tank = tank_plans.total_duration[:, None]
     t_otter = otter_plans.total_duration[:, None]
     fns = {
         "tank": lambda: uj.propagate(tank, tank_plans, t_tank).cov,
         "otter_fixed": lambda: uj.propagate(fixed, otter_plans, t_otter).cov,
         "otter_scheduled": lambda: uj.propagate(scheduled, otter_plans, t_otter).cov,
+        "otter_table": lambda: uj.propagate(table, otter_plans, t_otter).cov,
     }
     med = interleaved(fns, 2 if args.quick else args.repeat)
     cost = {k: {"us_per_plan": 1e6 * v / batch, "ratio_to_tank": v / med["tank"]}
             for k, v in med.items()}
     print(json.dumps(cost, indent=1))
+
+    trims = otter_plans.velocities.reshape((-1, 3))
+    g_exact = np.asarray(uj_model.trim_jit(scheduled, trims).gains)
+    g_table = np.asarray(uj_model.trim_jit(table, trims).gains)
+    std = {k: np.sqrt(np.asarray(uj.propagate(v, turn, times, linearization="sigma").cov)
+                      [1:, 4, 4]) for k, v in (("exact", scheduled), ("table", table))}
+    samples = uj.simulate(table, turn, times, jax.random.key(6), paths, dt=0.01)
+    mc_std = np.sqrt(np.asarray(samples.statistics()[1])[1:, 4, 4])
+    gain_table = {
+        "nodes": int(np.prod(table.gain_table.shape[:3])),
+        "design_first_call_s": first, "design_again_s": again,
+        "gain_rel_error_max": float(np.max(np.abs(g_table - g_exact)) / np.max(np.abs(g_exact))),
+        "turn_std_rel_diff_to_exact_max": float(np.max(np.abs(std["table"] / std["exact"] - 1))),
+        "turn_std_rel_error_to_own_mc_max": float(np.max(np.abs(std["table"] / mc_std - 1))),
+        "paths": paths,
+    }
+    print(json.dumps(gain_table, indent=1))
     out = {"environment": environment(dtype), "batch": batch, "fidelity": fidelity,
-           "cost": cost}
+           "cost": cost, "gain_table": gain_table}
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as fh:
         json.dump(out, fh, indent=1)

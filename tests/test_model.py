@@ -115,6 +115,66 @@ def test_scheduled_gains_are_python_controls_lqr_at_each_trim():
     np.testing.assert_allclose(uj.otter().gains, trims.gains[0], rtol=1e-10)
 
 
+SMALL_GRID = ((1.0, 1.5, 2.0), (0.0,), (-0.2, 0.0, 0.2))
+
+
+def test_gain_table_is_the_lqr_at_its_nodes_interpolated_between_them():
+    """scheduled='table': at the grid's nodes the gains are the exact per-trim design; in
+    between, scipy's RegularGridInterpolator of the table; beyond the edges, the edge's;
+    and dataclasses.replace designs the table again for a new controller model."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    from uncertainty_jax._model import trim_jit
+
+    exact = uj.otter(scheduled=True)
+    table = uj.otter(scheduled="table", gain_grid=SMALL_GRID)
+    assert table.scheduled and table.gain_table.shape == (3, 1, 3, 2, 6)
+    nodes = np.stack(np.meshgrid(*SMALL_GRID, indexing="ij"), -1).reshape(-1, 3)
+    rng = np.random.default_rng(3)
+    inside = np.stack([rng.uniform(1.0, 2.0, 20), np.zeros(20), rng.uniform(-0.2, 0.2, 20)], -1)
+    beyond = np.array([[3.0, 0.0, 0.5], [0.5, 0.0, -0.4]])
+    vel = jnp.asarray(np.concatenate([nodes, inside, beyond]))
+    want, got = (np.asarray(trim_jit(m, vel).gains) for m in (exact, table))
+    np.testing.assert_allclose(got[:9], want[:9], rtol=1e-10, atol=1e-12)
+    ref = RegularGridInterpolator((np.array(SMALL_GRID[0]), np.array(SMALL_GRID[2])),
+                                  np.asarray(table.gain_table)[:, 0])(inside[:, [0, 2]])
+    np.testing.assert_allclose(got[9:29], ref, rtol=1e-12, atol=1e-12)
+    # Interpolation on this grid stays within a few percent of the exact design.
+    assert np.max(np.abs(got[9:29] - want[9:29])) < 0.05 * np.max(np.abs(want[9:29]))
+    np.testing.assert_allclose(got[29:], np.asarray(table.gain_table)[[2, 0], 0, [2, 0]],
+                               rtol=1e-12)
+    # A replaced controller model gets its own table.
+    slower = {**table.control_params, "surge_damping": 2.0 * table.control_params["surge_damping"]}
+    other = dataclasses.replace(table, control_params=slower)
+    fresh = uj.VehicleModel(uj.otter_dynamics, table.params, table.noise, 2, actuated=(0, 2),
+                            Q=table.Q, R=table.R, control_params=slower,
+                            gain_grid=SMALL_GRID)
+    assert not np.allclose(other.gain_table, table.gain_table)
+    np.testing.assert_allclose(other.gain_table, fresh.gain_table, rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_gain_table_is_differentiable_in_the_controller_model():
+    """Built inside jax.grad, the table is designed on the traced θ̂ (the Riccati
+    solution's implicit derivative): the gradient of a final-time variance matches
+    central differences."""
+    base = uj.otter()
+
+    def final_var(damping):
+        control = {**base.params, "surge_damping": damping}
+        model = uj.VehicleModel(uj.otter_dynamics, base.params, base.noise, 2,
+                                actuated=(0, 2), Q=base.Q, R=base.R, control_params=control,
+                                gain_grid=SMALL_GRID)
+        return uj.propagate(model, TURN, jnp.array([50.0])).cov[0, 4, 4]
+
+    x0 = float(base.params["surge_damping"])
+    g = float(jax.grad(final_var)(x0))
+    h = 1e-4 * x0
+    fd = (float(final_var(x0 + h)) - float(final_var(x0 - h))) / (2 * h)
+    assert g != 0.0
+    np.testing.assert_allclose(g, fd, rtol=2e-4)  # the differences' truncation: 3e-5
+
+
 @pytest.mark.slow
 def test_model_is_jittable_vmappable_and_differentiable_in_plan_and_parameters():
     model = uj.otter()
@@ -183,6 +243,20 @@ def test_bad_models_are_named():
     with pytest.raises(ValueError, match="gains must have shape"):
         uj.VehicleModel(uj.otter_dynamics, uj.otter().params, noise, 2, actuated=(0, 2),
                         gains=np.zeros((3, 6)))
+    params = uj.otter().params
+    with pytest.raises(ValueError, match="gain_grid schedules designed gains"):
+        uj.VehicleModel(uj.otter_dynamics, params, noise, 2, actuated=(0, 2),
+                        gains=np.zeros((2, 6)), gain_grid=SMALL_GRID)
+    with pytest.raises(ValueError, match="'grid'.*r nodes must be finite and strictly"):
+        uj.VehicleModel(uj.otter_dynamics, params, noise, 2, actuated=(0, 2), Q=np.eye(6),
+                        R=np.eye(2), gain_grid=((1.0,), (0.0,), (0.1, 0.1)), name="grid")
+    with pytest.raises(ValueError, match="three non-empty"):
+        uj.VehicleModel(uj.otter_dynamics, params, noise, 2, actuated=(0, 2), Q=np.eye(6),
+                        R=np.eye(2), gain_grid=((1.0,), (0.0,)))
+    with pytest.raises(ValueError, match="scheduled must be False, True or 'table'"):
+        uj.otter(scheduled="yes")
+    with pytest.raises(ValueError, match="gain_grid needs scheduled='table'"):
+        uj.otter(scheduled=True, gain_grid=SMALL_GRID)
     with pytest.raises(TypeError, match="simulate: vehicle must be"):
         uj.simulate(object(), TURN, [0.0], jax.random.key(0), 1)
 
@@ -245,12 +319,14 @@ def test_every_public_function_takes_a_model():
 
 
 @pytest.mark.slow
-def test_otter_turn_against_nonlinear_monte_carlo():
+@pytest.mark.parametrize("scheduled", [False, "table"], ids=["fixed gains", "gain table"])
+def test_otter_turn_against_nonlinear_monte_carlo(scheduled):
     """The issue's target: on a turn at the Otter's cruise speed, the sigma-point
     propagation's cross-track std within 3 % of 2·10⁴ nonlinear paths at all times and its
     mean within 5 mm; the Jacobian at the mean alone is up to ~10 % off (the quadratic
-    drag). P_pass of a wall alongside the turn within 0.01 + 2σ of the paths' count."""
-    model = uj.otter()
+    drag). P_pass of a wall alongside the turn within 0.01 + 2σ of the paths' count. With
+    interpolated scheduled gains the paths run the same interpolated controller."""
+    model = uj.otter(scheduled=scheduled)
     times = np.linspace(0.0, 50.0, 501)
     n = 20_000
     samples = uj.simulate(model, TURN, times, jax.random.key(11), n, dt=0.01)

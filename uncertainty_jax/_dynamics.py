@@ -77,7 +77,8 @@ def error_dynamics(vehicle, velocities, trim=None):
     a = trim.a_nu.astype(dtype)
     b = trim.b.astype(dtype)
     k = trim.gains.astype(dtype)
-    top = jnp.concatenate([a - b @ k[..., :3], -b @ k[..., 3:]], axis=-1)  # (..., 3, 6)
+    bk = mm(b, k)  # fused, not one library call per maneuver (see _linalg)
+    top = jnp.concatenate([a - bk[..., :3], -bk[..., 3:]], axis=-1)  # (..., 3, 6)
     batch = velocities.shape[:-1]
     top = jnp.broadcast_to(top, batch + (3, 6))
     eye = jnp.broadcast_to(jnp.eye(3, dtype=dtype), batch + (3, 3))

@@ -15,7 +15,9 @@ hold for any smooth plant once it is linearised about each trim ``ν_r``:
   ``a`` and ``b`` in ``A₀`` (27);
 - **gains**: one fixed ``K`` as in the paper, or scheduled: designed per trim by the LQR
   of :func:`design_gains` on the controller model's Jacobians at that trim, inside the
-  same jitted, vmapped program.
+  same jitted, vmapped program; or, as a scheduled controller is built on board, designed
+  once at the nodes of a grid of trims (``gain_grid``) and interpolated multilinearly
+  between them, so that a plan pays no Riccati solve.
 
 Everything is JAX, so it is jitted, batched over plans and differentiable in the plan
 and in ``θ``. :func:`otter` is a published small craft written this way.
@@ -41,8 +43,9 @@ from ._vehicle import Vehicle
 #: Gauss–Newton steps of the trim's least squares (one is exact for an affine ``f``).
 TRIM_STEPS = 4
 
-_DATA = ["params", "noise", "gains", "Q", "R", "control_params", "input_limits"]
-_META = ["dynamics", "num_inputs", "actuated", "name"]
+_DATA = ["params", "noise", "gains", "Q", "R", "control_params", "input_limits",
+         "gain_table"]
+_META = ["dynamics", "num_inputs", "actuated", "name", "gain_grid"]
 
 
 @functools.partial(_checks.register_validated_pytree, fields=_DATA, meta=_META)
@@ -73,6 +76,15 @@ class VehicleModel:
     - ``input_limits``: ``(low, high)``, each (m,), or ``None``. A trim whose ``τ_r``
       lies outside is infeasible; :func:`simulate` saturates ``τ`` there.
     - ``name``: used in messages.
+    - ``gain_grid``: with ``gains=None``, ``(u_nodes, v_nodes, r_nodes)``, each a strictly
+      increasing sequence of one or more trim velocities: the scheduled gains are designed
+      once, when the model is made, at every node of this grid (the LQR above, on ``θ̂``),
+      stored in ``gain_table`` (n_u, n_v, n_r, m, 6), and interpolated multilinearly in
+      ``ν_r`` at each trim, held constant beyond the grid's edges. A plan then costs what
+      it costs with fixed gains; the design's cost is paid once per model (and is
+      differentiated, if the model is built inside a transformation of ``θ̂``).
+      ``dataclasses.replace`` designs the table again for the new fields. Default
+      ``None``: designed exactly at each trim.
 
     Leading batch axes on every array leaf (as from ``jax.vmap`` of a factory, one model
     per quadrature node) are batch axes of the model; ``noise`` says what they are.
@@ -94,6 +106,8 @@ class VehicleModel:
     control_params: Any = None
     input_limits: tuple | None = None
     name: str = "VehicleModel"
+    gain_grid: tuple | None = None
+    gain_table: jax.Array | None = dataclasses.field(default=None, init=False, repr=False)
 
     #: Models add the trim's feasibility and stability to the result checks.
     checks_trims = True
@@ -122,8 +136,22 @@ class VehicleModel:
         object.__setattr__(self, "actuated", act)
         if self.control_params is None:
             object.__setattr__(self, "control_params", self.params)
+        if self.gain_grid is not None:
+            object.__setattr__(self, "gain_grid", _check_grid(self.gain_grid, name))
+            if self.gains is not None:
+                raise ValueError(f"VehicleModel {name!r}: gain_grid schedules designed gains;"
+                                 " give gains=None with Q and R, not fixed gains")
+        self._validate()
+        if self.gain_grid is not None:
+            if self.batch_shape:
+                raise ValueError(f"VehicleModel {name!r}: a gain_grid is designed for one "
+                                 "model; build a batch of models under jax.vmap of a factory")
+            object.__setattr__(self, "gain_table", _design_table(self))
+
+    def _validate(self):
+        name, m = self.name, self.num_inputs
         if not _checks.is_arraylike(self.noise):
-            return  # a rebuild by JAX (tracers, placeholders): no second validation
+            return  # made under a transformation (a vmapped factory): checked there
         noise = _checks.as_float_array(self.noise, "noise", (3, 3), batch=True)
         _checks.check_symmetric_psd(noise, "noise")
         object.__setattr__(self, "noise", noise)
@@ -177,7 +205,8 @@ class VehicleModel:
 
     @property
     def scheduled(self) -> bool:
-        """True when the gains are designed per trim (``gains=None``)."""
+        """True when the gains are designed per trim (``gains=None``), exactly or from
+        the table on ``gain_grid``."""
         return self.gains is None
 
     @property
@@ -227,7 +256,9 @@ class VehicleModel:
         ok = jnp.max(jnp.abs(held(tau))) <= jnp.sqrt(jnp.finfo(dtype).eps) * scale
         if self.input_limits is not None:
             ok = ok & jnp.all(tau >= self.input_limits[0]) & jnp.all(tau <= self.input_limits[1])
-        if self.scheduled:
+        if self.gain_table is not None:
+            gains = interpolate_gains(self.gain_grid, self.gain_table.astype(dtype), nu_r)
+        elif self.scheduled:
             a_hat, b_hat = jax.jacfwd(self.dynamics, argnums=(0, 1))(nu_r, tau,
                                                                     self.control_params)
             a, b = local_open_loop(a_hat, b_hat, nu_r)
@@ -262,6 +293,70 @@ class VehicleModel:
         control = {"a": vehicle.model_damping, "b": vehicle.input_matrix}
         return cls(linear_dynamics, params, vehicle.noise, vehicle.num_inputs,
                    actuated=actuated, gains=vehicle.gains, control_params=control, name=name)
+
+
+def _check_grid(grid, name):
+    """``gain_grid`` as three tuples of floats, each strictly increasing (static data)."""
+    try:
+        axes = tuple(tuple(float(x) for x in np.asarray(axis, dtype=float).reshape(-1))
+                     for axis in grid)
+    except (TypeError, ValueError):  # TracerArrayConversionError is a TypeError
+        raise ValueError(f"VehicleModel {name!r}: gain_grid must be (u_nodes, v_nodes, "
+                         f"r_nodes) of concrete numbers, got {grid!r}") from None
+    if len(axes) != 3 or any(len(a) == 0 for a in axes):
+        raise ValueError(f"VehicleModel {name!r}: gain_grid must be three non-empty "
+                         f"sequences (u_nodes, v_nodes, r_nodes), got {grid!r}")
+    for label, a in zip("uvr", axes):
+        if not np.all(np.isfinite(a)) or np.any(np.diff(a) <= 0):
+            raise ValueError(f"VehicleModel {name!r}: gain_grid's {label} nodes must be "
+                             f"finite and strictly increasing, got {list(a)}")
+    return axes
+
+
+def _design_table(model):
+    """The LQR gains at every node of ``model.gain_grid``: (n_u, n_v, n_r, m, 6)."""
+    exact = object.__new__(VehicleModel)
+    for f in dataclasses.fields(VehicleModel):
+        object.__setattr__(exact, f.name, getattr(model, f.name))
+    object.__setattr__(exact, "gain_grid", None)
+    dtype = jnp.result_type(*[x for x in jax.tree.leaves(model.control_params)
+                              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)], float)
+    nodes = jnp.stack(jnp.meshgrid(*(jnp.asarray(a, dtype) for a in model.gain_grid),
+                                   indexing="ij"), axis=-1)
+    table = trim_jit(exact, nodes).gains
+    if _checks.is_concrete(table) and not np.all(np.isfinite(np.asarray(table))):
+        bad = np.argwhere(~np.all(np.isfinite(np.asarray(table)), axis=(-2, -1)))[0]
+        node = np.asarray(nodes)[tuple(bad)]
+        raise ValueError(f"VehicleModel {model.name!r}: no LQR gain at the gain_grid node "
+                         f"ν_r = {np.array2string(node, precision=4)} (the linearised pair "
+                         "is not stabilisable there); move the grid inside the envelope")
+    return table
+
+
+def interpolate_gains(grid, table, nu_r):
+    """Multilinear interpolation of ``table`` (n_u, n_v, n_r, ...) on ``grid`` at ``ν_r``
+    (3,), holding the edge values beyond the grid (as a scheduled controller clamps its
+    scheduling variables).
+
+    Written as hat-function weights on every node contracted with the table (one matrix
+    product over a batch of trims) rather than as gathers: XLA fuses gathers into the
+    gains' consumers and redoes them for every element of every product.
+    """
+    weights = None
+    for axis, nodes in enumerate(grid):
+        at = np.asarray(nodes)
+        if at.size == 1:
+            w = jnp.ones((1,), nu_r.dtype)
+        else:
+            x = jnp.clip(nu_r[axis], at[0], at[-1])
+            gaps = np.diff(at)
+            left = np.concatenate([[np.inf], gaps])  # width of the interval below a node
+            right = np.concatenate([gaps, [np.inf]])  # and above it
+            dx = x - jnp.asarray(at, nu_r.dtype)
+            w = jnp.maximum(0.0, 1.0 - jnp.where(dx >= 0, dx / right, -dx / left))
+        weights = w if weights is None else (weights[..., None] * w).reshape(-1)
+    flat = table.reshape((weights.shape[0], -1))
+    return (weights @ flat).reshape(table.shape[3:])
 
 
 def linear_dynamics(nu, tau, params):

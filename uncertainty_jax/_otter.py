@@ -129,8 +129,14 @@ def _solve3(a, b):
                       jnp.dot(c0, jnp.cross(c1, b))]) / det
 
 
-def otter(noise=None, *, scheduled: bool = False, Q=None, R=None,
-          design_speed: float = CRUISE_SPEED) -> VehicleModel:
+#: The default ``gain_grid`` of ``otter(scheduled="table")``: surge 0.25–3.0 m/s every
+#: 0.25 m/s (the craft's top speed is about 3 m/s), no sway, yaw rate ±0.5 rad/s every
+#: 0.1 rad/s; 132 nodes.
+OTTER_GAIN_GRID = (tuple(0.25 * np.arange(1, 13)), (0.0,), tuple(0.1 * np.arange(-5, 6)))
+
+
+def otter(noise=None, *, scheduled: bool | str = False, Q=None, R=None,
+          design_speed: float = CRUISE_SPEED, gain_grid=None) -> VehicleModel:
     """The Otter USV (horizontal plane) under the paper's full-state feedback.
 
     - Plant: :func:`otter_dynamics` with :func:`otter_parameters`; inputs the two
@@ -145,8 +151,16 @@ def otter(noise=None, *, scheduled: bool = False, Q=None, R=None,
     - Gains: LQR with Bryson's weights (default ``Q = diag(1/0.1², 1/0.1², 1/0.05²,
       1/0.5², 1/0.5², 1/0.1²)`` on ``[u, v, r, x, y, ψ]`` errors, ``R = I₂/50²`` on the
       thrusts); fixed, designed at ``design_speed`` straight ahead (default 1.5 m/s,
-      the published example's cruise), or with ``scheduled=True`` designed per trim.
+      the published example's cruise); with ``scheduled=True`` designed exactly at
+      each trim (one Riccati solve per maneuver and plan); with ``scheduled="table"``
+      designed once at the nodes of ``gain_grid`` (default :data:`OTTER_GAIN_GRID`) and
+      interpolated between them, as an on-board scheduler does (a plan then costs what
+      it costs with fixed gains; see :class:`VehicleModel`).
     """
+    if scheduled not in (False, True, "table"):
+        raise ValueError(f"otter: scheduled must be False, True or 'table', got {scheduled!r}")
+    if gain_grid is not None and scheduled != "table":
+        raise ValueError("otter: gain_grid needs scheduled='table'")
     params = {k: jnp.asarray(v) for k, v in otter_parameters().items()}
     if noise is None:
         noise = 1e-4
@@ -157,6 +171,10 @@ def otter(noise=None, *, scheduled: bool = False, Q=None, R=None,
         else jnp.asarray(Q)
     r = jnp.eye(2) / 50.0 ** 2 if R is None else jnp.asarray(R)
     limits = (jnp.full((2,), -params["thrust_astern"]), jnp.full((2,), params["thrust_ahead"]))
+    if scheduled == "table":
+        return VehicleModel(otter_dynamics, params, noise, 2, actuated=(0, 2), Q=q, R=r,
+                            input_limits=limits, name="otter",
+                            gain_grid=OTTER_GAIN_GRID if gain_grid is None else gain_grid)
     model = VehicleModel(otter_dynamics, params, noise, 2, actuated=(0, 2), Q=q, R=r,
                          input_limits=limits, name="otter")
     if scheduled:
