@@ -16,7 +16,8 @@ Writes ``benchmarks/results/vehicle_models.json``:
   plans, for the towing tank (linear ``Vehicle``), the Otter with fixed gains, with
   gains designed exactly per trim (``scheduled=True``) and with gains interpolated from a
   table designed once per model (``scheduled="table"``), interleaved, as medians; and the
-  ratios to the tank.
+  ratios to the tank and to the Otter's linearisation at cruise written as a linear
+  ``Vehicle`` (the same plans and stiffness, so the same number of doublings).
 - ``gain_table``: the table's design time (first, compiling, and again), its gains
   against the exact per-trim design on the cost batch's trims, and on the turn: the
   cross-track std of the table-scheduled Otter against the exactly scheduled one, and
@@ -44,6 +45,8 @@ def main(argv=None):
     parser.add_argument("--paths", type=int, default=20_000)
     parser.add_argument("--batch", type=int, default=4096)
     parser.add_argument("--repeat", type=int, default=7)
+    parser.add_argument("--skip-fidelity", action="store_true",
+                        help="only the cost and the gain table (for a timing rerun)")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(
         __file__)), "results", "vehicle_models.json"))
     args = parser.parse_args(argv)
@@ -60,7 +63,9 @@ def main(argv=None):
     th = -np.pi / 2 + 1.45
     along = np.array([-np.sin(th), np.cos(th)])
     fidelity = {}
-    for label, noise, offset in (("default noise", None, 0.7), ("10x noise", 1e-3, 0.85)):
+    cases = () if args.skip_fidelity else (("default noise", None, 0.7),
+                                            ("10x noise", 1e-3, 0.85))
+    for label, noise, offset in cases:
         model = uj.otter(noise=noise)
         at = np.array([30.0, 10.0]) + (10.0 + offset) * np.array([np.cos(th), np.sin(th)])
         wall = [uj.Segment(at - 3 * along, at + 3 * along)]
@@ -100,14 +105,24 @@ def main(argv=None):
     again = time.perf_counter() - start
     t_tank = tank_plans.total_duration[:, None]
     t_otter = otter_plans.total_duration[:, None]
+    # The Otter's own linearisation at cruise as a linear Vehicle: the same plans and the
+    # same stiffness (so the same doublings) as the model, without the model's per-trim
+    # work; the tank's A₀ is slower and needs two doublings fewer.
+    cruise = uj_model.trim_jit(fixed, jnp.asarray([[1.5, 0.0, 0.0]]))
+    b = cruise.b[0]
+    b_inv = jnp.zeros((2, 3), b.dtype).at[:, jnp.array([0, 2])].set(
+        jnp.linalg.inv(b[jnp.array([0, 2])]))
+    linear = uj.Vehicle(cruise.a_nu[0], b, fixed.noise, fixed.gains, b_inv)
     fns = {
         "tank": lambda: uj.propagate(tank, tank_plans, t_tank).cov,
+        "otter_linearised": lambda: uj.propagate(linear, otter_plans, t_otter).cov,
         "otter_fixed": lambda: uj.propagate(fixed, otter_plans, t_otter).cov,
         "otter_scheduled": lambda: uj.propagate(scheduled, otter_plans, t_otter).cov,
         "otter_table": lambda: uj.propagate(table, otter_plans, t_otter).cov,
     }
     med = interleaved(fns, 2 if args.quick else args.repeat)
-    cost = {k: {"us_per_plan": 1e6 * v / batch, "ratio_to_tank": v / med["tank"]}
+    cost = {k: {"us_per_plan": 1e6 * v / batch, "ratio_to_tank": v / med["tank"],
+                "ratio_to_linearised": v / med["otter_linearised"]}
             for k, v in med.items()}
     print(json.dumps(cost, indent=1))
 

@@ -128,7 +128,8 @@ def test_vehicle_models_benchmark_quick(tmp_path):
     errs = [rows[k]["std_rel_error_max"] for k in ("sigma", "mean", "reference")]
     assert errs == sorted(errs) and errs[0] < 0.06
     assert rows["sigma"]["mean_error_max_m"] < 0.005 < rows["reference"]["mean_error_max_m"]
-    assert set(data["cost"]) == {"tank", "otter_fixed", "otter_scheduled", "otter_table"}
+    assert set(data["cost"]) == {"tank", "otter_linearised", "otter_fixed", "otter_scheduled",
+                                 "otter_table"}
     assert data["gain_table"]["gain_rel_error_max"] < 0.1
     assert all(v["us_per_plan"] > 0 for v in data["cost"].values())
 

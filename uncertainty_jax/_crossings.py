@@ -254,12 +254,22 @@ def segment_first_crossings(m, p, a, u, n, length, weights):
         return jnp.where(empty, 1.0, jnp.clip(untouched / jnp.where(empty, 1.0, side),
                                               0.0, 1.0))
 
+    def update(u_plus, u_minus, r_plus, r_minus, up, dn, oup, odn):
+        return (jnp.maximum(u_plus - r_plus * (dn + odn) + r_minus * oup, 0.0),
+                jnp.maximum(u_minus - r_minus * (up + oup) + r_plus * odn, 0.0))
+
     def step(carry, x):
+        # Explicit midpoint over the node's share of time: the shares at the start give
+        # a predictor, the shares halfway the update (second order in the spacing; the
+        # shares at the start alone, first order, were 0.006 off on a short wall whose
+        # two ends the mean passes at 301 times, and 0.0001 at 1201).
         u_plus, u_minus = carry
         sp, sm, up, dn, oup, odn = x
-        r_plus, r_minus = share(u_plus, sp), share(u_minus, sm)
-        u_plus = jnp.maximum(u_plus - r_plus * (dn + odn) + r_minus * oup, 0.0)
-        u_minus = jnp.maximum(u_minus - r_minus * (up + oup) + r_plus * odn, 0.0)
+        p_plus, p_minus = update(u_plus, u_minus, share(u_plus, sp), share(u_minus, sm),
+                                 up, dn, oup, odn)
+        r_plus = share(0.5 * (u_plus + p_plus), sp)
+        r_minus = share(0.5 * (u_minus + p_minus), sm)
+        u_plus, u_minus = update(u_plus, u_minus, r_plus, r_minus, up, dn, oup, odn)
         return (u_plus, u_minus), (r_plus, r_minus)
 
     init = (s_plus[0], s_minus[0])

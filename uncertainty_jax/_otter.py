@@ -153,7 +153,8 @@ def otter(noise=None, *, scheduled: bool | str = False, Q=None, R=None,
       thrusts); fixed, designed at ``design_speed`` straight ahead (default 1.5 m/s,
       the published example's cruise); with ``scheduled=True`` designed exactly at
       each trim (one Riccati solve per maneuver and plan); with ``scheduled="table"``
-      designed once at the nodes of ``gain_grid`` (default :data:`OTTER_GAIN_GRID`) and
+      designed once at the nodes of ``gain_grid`` (default ``OTTER_GAIN_GRID``: 12 speeds
+      0.25–3 m/s, no sway, 11 yaw rates within ±0.5 rad/s) and
       interpolated between them, as an on-board scheduler does (a plan then costs what
       it costs with fixed gains; see :class:`VehicleModel`).
     """
