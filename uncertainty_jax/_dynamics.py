@@ -99,11 +99,19 @@ def hurwitz(a0):
     """
     n = a0.shape[-1]
     eye = jnp.eye(n, dtype=a0.dtype)
-    coeffs = [jnp.ones(a0.shape[:-2], a0.dtype)]  # monic: s^n + c1 s^(n-1) + ...
-    m = jnp.zeros_like(a0)
-    for k in range(1, n + 1):
-        m = mm(a0, m) + coeffs[-1][..., None, None] * eye
-        coeffs.append(-jnp.trace(mm(a0, m), axis1=-2, axis2=-1) / k)
+    # Faddeev–LeVerrier: M_1 = I, c_1 = −tr A; M_k = A M_{k−1} + c_{k−1} I and
+    # c_k = −tr(A M_k)/k. The product A M_k serves both c_k and M_{k+1}, and the last
+    # trace needs no product (tr(A M) = Σ A ∘ Mᵀ): four products for n = 6.
+    coeffs = [jnp.ones(a0.shape[:-2], a0.dtype), -jnp.trace(a0, axis1=-2, axis2=-1)]
+    am = a0  # A M_1
+    for k in range(2, n + 1):
+        m_k = am + coeffs[-1][..., None, None] * eye
+        if k < n:
+            am = mm(a0, m_k)
+            tr = jnp.trace(am, axis1=-2, axis2=-1)
+        else:
+            tr = jnp.sum(a0 * jnp.swapaxes(m_k, -1, -2), axis=(-2, -1))
+        coeffs.append(-tr / k)
     # Routh array, row by row; each row keeps its length by zero padding.
     top = coeffs[0::2]
     low = coeffs[1::2] + [jnp.zeros_like(coeffs[0])] * (len(coeffs[0::2]) - len(coeffs[1::2]))

@@ -40,7 +40,7 @@ from ._linalg import mv
 from ._lqr import local_open_loop, solve_care
 from ._vehicle import Vehicle
 
-#: Gauss–Newton steps of the trim's least squares (one is exact for an affine ``f``).
+#: Steps of the trim's least squares (one is exact for an affine ``f``).
 TRIM_STEPS = 4
 
 _DATA = ["params", "noise", "gains", "Q", "R", "control_params", "input_limits",
@@ -241,16 +241,21 @@ class VehicleModel:
         return jax.tree.map(lambda x: x.reshape(velocities.shape[:-1] + x.shape[1:]), trim)
 
     def _trim_one(self, nu_r):
-        act = jnp.asarray(self.actuated)
         dtype = nu_r.dtype
 
         def held(tau):  # the actuated directions of the controller's model
-            return self.dynamics(nu_r, tau, self.control_params)[act]
+            out = self.dynamics(nu_r, tau, self.control_params)
+            # Static slices, not a gather (XLA would redo a gather in every consumer).
+            return jnp.stack([out[i] for i in self.actuated])
 
         tau = jnp.zeros((self.num_inputs,), dtype)
+        # Gauss–Newton with the Jacobian of the first step kept (a chord method): exact
+        # in one step for f affine in τ, linearly convergent otherwise; the residual test
+        # below catches a trim it does not reach. One pinv (an SVD per maneuver) instead
+        # of one per step.
+        pinv = jnp.linalg.pinv(jax.jacfwd(held)(tau))
         for _ in range(TRIM_STEPS):
-            jac = jax.jacfwd(held)(tau)
-            tau = tau - jnp.linalg.pinv(jac) @ held(tau)
+            tau = tau - mv(pinv, held(tau))
         scale = 1.0 + jnp.max(jnp.abs(self.dynamics(nu_r, jnp.zeros_like(tau),
                                                     self.control_params)))
         ok = jnp.max(jnp.abs(held(tau))) <= jnp.sqrt(jnp.finfo(dtype).eps) * scale
