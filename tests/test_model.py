@@ -344,3 +344,16 @@ def test_otter_turn_against_nonlinear_monte_carlo(scheduled):
     se = np.sqrt(frac * (1 - frac) / n)
     assert 0.05 < frac < 0.95
     assert abs(p - frac) < 0.01 + 2 * se, (p, frac, se)
+
+
+def test_hurwitz_test_against_numpy_eigenvalues():
+    """The closed-loop stability test (characteristic polynomial and Routh array, no
+    eigensolver) against numpy's eigenvalues, away from the imaginary axis."""
+    from uncertainty_jax._dynamics import hurwitz
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(4000, 6, 6)) - rng.uniform(0.0, 3.0, (4000, 1, 1)) * np.eye(6)
+    top = np.max(np.linalg.eigvals(a).real, -1)
+    clear = np.abs(top) > 1e-6
+    assert 0.2 < np.mean(top < 0) < 0.8
+    np.testing.assert_array_equal(np.asarray(hurwitz(jnp.asarray(a)))[clear], (top < 0)[clear])
