@@ -40,7 +40,7 @@ from ._linalg import mv
 from ._lqr import local_open_loop, solve_care
 from ._vehicle import Vehicle
 
-#: Steps of the trim's least squares (one is exact for an affine ``f``).
+#: Gauss–Newton steps of the trim's least squares (one is exact for an affine ``f``).
 TRIM_STEPS = 4
 
 _DATA = ["params", "noise", "gains", "Q", "R", "control_params", "input_limits",
@@ -249,13 +249,11 @@ class VehicleModel:
             return jnp.stack([out[i] for i in self.actuated])
 
         tau = jnp.zeros((self.num_inputs,), dtype)
-        # Gauss–Newton with the Jacobian of the first step kept (a chord method): exact
-        # in one step for f affine in τ, linearly convergent otherwise; the residual test
-        # below catches a trim it does not reach. One pinv (an SVD per maneuver) instead
-        # of one per step.
-        pinv = jnp.linalg.pinv(jax.jacfwd(held)(tau))
+        # Gauss–Newton (a chord method, keeping the first step's pinv, was measured
+        # cheaper but converges only linearly where f is not affine in τ, and the
+        # residual test below would then mark reachable trims infeasible).
         for _ in range(TRIM_STEPS):
-            tau = tau - mv(pinv, held(tau))
+            tau = tau - mv(jnp.linalg.pinv(jax.jacfwd(held)(tau)), held(tau))
         scale = 1.0 + jnp.max(jnp.abs(self.dynamics(nu_r, jnp.zeros_like(tau),
                                                     self.control_params)))
         ok = jnp.max(jnp.abs(held(tau))) <= jnp.sqrt(jnp.finfo(dtype).eps) * scale
