@@ -319,13 +319,12 @@ def test_every_public_function_takes_a_model():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scheduled", [False, "table"], ids=["fixed gains", "gain table"])
-def test_otter_turn_against_nonlinear_monte_carlo(scheduled):
+def test_otter_turn_against_nonlinear_monte_carlo(scheduled=False):
     """The issue's target: on a turn at the Otter's cruise speed, the sigma-point
     propagation's cross-track std within 3 % of 2·10⁴ nonlinear paths at all times and its
     mean within 5 mm; the Jacobian at the mean alone is up to ~10 % off (the quadratic
-    drag). P_pass of a wall alongside the turn within 0.01 + 2σ of the paths' count. With
-    interpolated scheduled gains the paths run the same interpolated controller."""
+    drag). P_pass of a wall alongside the turn within 0.01 + 2σ of the paths' count. (The
+    gain-table Otter against its own paths: ``test_vehicle_models_benchmark_quick``.)"""
     model = uj.otter(scheduled=scheduled)
     times = np.linspace(0.0, 50.0, 501)
     n = 20_000
