@@ -131,7 +131,7 @@ def test_vehicle_models_benchmark_quick(tmp_path):
     assert set(data["cost"]) == {"tank", "otter_linearised", "otter_fixed", "otter_scheduled",
                                  "otter_table"}
     # The gain-table Otter's std against 2000 paths of its own interpolated controller
-    # (3.5 % standard error of the max over the turn; 2.4 % at 2·10⁴ paths).
+    # (1.6 % standard error per time at 2000 paths; measured 2.4 % at 2·10⁴ paths).
     assert data["gain_table"]["gain_rel_error_max"] < 0.1
     assert data["gain_table"]["turn_std_rel_error_to_own_mc_max"] < 0.1
     assert all(v["us_per_plan"] > 0 for v in data["cost"].values())
