@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._dynamics import Trim, error_dynamics, hurwitz
+from ._dynamics import Trim, dtype_of, error_dynamics, hurwitz
 from ._linalg import mv
 from ._lqr import local_open_loop, solve_care
 from ._vehicle import Vehicle
@@ -80,8 +80,8 @@ class VehicleModel:
       increasing sequence of one or more trim velocities: the scheduled gains are designed
       once, when the model is made, at every node of this grid (the LQR above, on ``θ̂``),
       stored in ``gain_table`` (n_u, n_v, n_r, m, 6), and interpolated multilinearly in
-      ``ν_r`` at each trim, held constant beyond the grid's edges. A plan then costs what
-      it costs with fixed gains; the design's cost is paid once per model (and is
+      ``ν_r`` at each trim, held constant beyond the grid's edges. A plan then costs
+      little more than with fixed gains (1.25× measured on the Otter); the design's cost is paid once per model (and is
       differentiated, if the model is built inside a transformation of ``θ̂``).
       ``dataclasses.replace`` designs the table again for the new fields. Default
       ``None``: designed exactly at each trim.
@@ -245,7 +245,7 @@ class VehicleModel:
 
         def held(tau):  # the actuated directions of the controller's model
             out = self.dynamics(nu_r, tau, self.control_params)
-            # Static slices, not a gather (XLA would redo a gather in every consumer).
+            # Static slices rather than a gather (the indices are static).
             return jnp.stack([out[i] for i in self.actuated])
 
         tau = jnp.zeros((self.num_inputs,), dtype)
@@ -322,8 +322,7 @@ def _design_table(model):
     for f in dataclasses.fields(VehicleModel):
         object.__setattr__(exact, f.name, getattr(model, f.name))
     object.__setattr__(exact, "gain_grid", None)
-    dtype = jnp.result_type(*[x for x in jax.tree.leaves(model.control_params)
-                              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)], float)
+    dtype = dtype_of(model.control_params, float)
     nodes = jnp.stack(jnp.meshgrid(*(jnp.asarray(a, dtype) for a in model.gain_grid),
                                    indexing="ij"), axis=-1)
     table = trim_jit(exact, nodes).gains
