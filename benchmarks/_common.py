@@ -10,6 +10,10 @@ import time
 import jax
 import numpy as np
 
+# First-call times must include compilation: no persistent compilation cache, even where
+# the environment (the test suite) names one. Every script imports this module first.
+jax.config.update("jax_enable_compilation_cache", False)
+
 
 def environment(dtype) -> dict:
     dev = jax.devices()[0]

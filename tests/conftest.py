@@ -1,6 +1,23 @@
-import jax
-import numpy as np
-import pytest
+import os
+import pathlib
+
+# XLA's compilation is most of this suite's time, and many tests compile the same
+# programs (the paper plan, the tank). JAX's persistent compilation cache keeps them on
+# disk, shared by the xdist workers, the subprocesses and the notebook kernels (which read
+# the environment variables), and by later runs. Every program is cached, however quick
+# to compile. A cache the caller chose is left alone; the benchmarks turn it off, so that
+# their first-call times include compilation.
+_CACHE = pathlib.Path(__file__).resolve().parent.parent / ".jax_cache"
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 # The library follows its inputs' dtype and never touches the config; the tests run in
 # float64 (float32 is tested explicitly, at a looser tolerance).
