@@ -288,6 +288,30 @@ def test_trims_the_actuators_cannot_hold_are_reported():
         assert bool(uj.propagate(model, TURN, jnp.array([50.0])).valid)
 
 
+def test_trims_found_once_on_the_host_equal_the_traced_path():
+    """With concrete values, propagate finds a model's trims, tests them and bounds A₀ in
+    one program and then reads them (TrimmedPlans); under jit it finds and tests them
+    inside the propagation. Both give the same moments and result codes: a feasible
+    plan, an infeasible trim and a closed loop that is not Hurwitz."""
+    model = uj.otter()
+    fast = TURN.velocities.at[2, 0].set(3.5)
+    plans = uj.Plan(jnp.stack([TURN.velocities, fast, TURN.velocities]), TURN.durations)
+    times = jnp.array([[0.0, 17.0, 50.0]] * 3)
+    traced = jax.jit(lambda m, p, t: uj.propagate(m, p, t, squarings=12))
+    for vehicle in (model, dataclasses.replace(model, gains=-model.gains)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            host = uj.propagate(vehicle, plans, times, squarings=12)
+        ref = traced(vehicle, plans, times)
+        np.testing.assert_array_equal(host.result, ref.result)
+        ok = np.asarray(ref.result) == 0
+        np.testing.assert_allclose(host.cov[ok], ref.cov[ok], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(host.mean[ok], ref.mean[ok], rtol=1e-12, atol=1e-15)
+        if vehicle is model:
+            assert host.result.tolist() == [0, uj.RESULTS.trim_infeasible, 0]
+    assert host.result.tolist() == [uj.RESULTS.unstable] * 3  # the flipped gains
+
+
 @pytest.mark.slow
 def test_every_public_function_takes_a_model():
     model = uj.otter()

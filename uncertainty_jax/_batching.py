@@ -17,9 +17,12 @@ from ._transition import squarings_for
 
 
 def flat(x, tail, batch, dtype):
-    """``x`` as ``dtype``, broadcast to ``batch + tail`` and flattened to (size,) + tail."""
+    """``x`` as ``dtype`` (if floating; flags keep theirs), broadcast to ``batch + tail``
+    and flattened to (size,) + tail."""
     size = int(np.prod(batch, dtype=np.int64))
-    return jnp.broadcast_to(x.astype(dtype), batch + tail).reshape((size,) + tail)
+    if jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(dtype)
+    return jnp.broadcast_to(x, batch + tail).reshape((size,) + tail)
 
 
 def flat_inputs(vehicle, velocities, durations, mean0, cov0, batch, dtype):
@@ -37,13 +40,16 @@ def flat_inputs(vehicle, velocities, durations, mean0, cov0, batch, dtype):
             flat(cov0, (6, 6), batch, dtype))
 
 
-def host_squarings(vehicle, velocities, durations, times):
+def host_squarings(vehicle, velocities, durations, times, feedback=None):
     """Doublings needed for the whole-maneuver and the between-times operators, from a
-    bound on ``‖A₀‖₁`` and the longest maneuver and gap between times."""
+    bound on ``‖A₀‖₁`` and the longest maneuver and gap between times. ``feedback``: the
+    vehicle's ``feedback_bound(velocities)``, where the caller already has it."""
     # ‖A₀‖₁ <= largest column sum of the feedback rows + that of [I₃, S_νᵀ] (29).
     vel = np.abs(np.asarray(velocities, np.float64))
     speed = np.max(vel.sum(-1), initial=0.0)
-    bound = vehicle.feedback_bound(velocities) + max(1.0, speed)
+    if feedback is None:
+        feedback = vehicle.feedback_bound(velocities)
+    bound = feedback + max(1.0, speed)
     dur = np.asarray(durations, np.float64)
     longest = float(np.max(dur, initial=0.0))
     ts = np.sort(np.asarray(times, np.float64), axis=-1)

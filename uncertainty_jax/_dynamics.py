@@ -32,7 +32,10 @@ class Trim(NamedTuple):
     - ``d_nu``: the forcing ``f(ν_r, τ_r)`` (..., 3): what the feedforward leaves
       unbalanced, from underactuation (39) and from the controller's model error (43);
     - ``ok``: (...,) bool, the actuators can hold the trim (always true for a
-      :class:`Vehicle`).
+      :class:`Vehicle`);
+    - ``stable``: (...,) bool, the closed loop ``A₀`` is Hurwitz there, where it was
+      already tested (:func:`._model.trimmed_plans`); ``None`` otherwise, and
+      :func:`trim_checks` tests it.
     """
 
     tau: jax.Array
@@ -41,12 +44,14 @@ class Trim(NamedTuple):
     b: jax.Array
     d_nu: jax.Array
     ok: jax.Array
+    stable: jax.Array | None = None
 
     def at(self, j):
         """The trim of maneuver ``j`` (for a one-axis table of maneuvers)."""
         pick = lambda x, core: x[j] if x.ndim > core else x  # noqa: E731
         return Trim(self.tau[j], pick(self.gains, 2), pick(self.a_nu, 2), pick(self.b, 2),
-                    self.d_nu[j], self.ok[j])
+                    self.d_nu[j], self.ok[j],
+                    None if self.stable is None else self.stable[j])
 
 
 def dtype_of(vehicle, *more):
@@ -136,5 +141,6 @@ def trim_checks(vehicle, a0, trim, durations):
     if not vehicle.checks_trims:
         return []
     used = durations > 0
-    return [(jnp.all(hurwitz(a0) | ~used), RESULTS.unstable),
+    stable = hurwitz(a0) if trim.stable is None else trim.stable
+    return [(jnp.all(stable | ~used), RESULTS.unstable),
             (jnp.all(trim.ok | ~used), RESULTS.trim_infeasible)]

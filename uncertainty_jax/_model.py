@@ -379,6 +379,54 @@ def _feedback_bound(model, velocities):
     return jnp.max(jax.lax.map(rows, flat))
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TrimmedPlans:
+    """A :class:`VehicleModel` with its trims already found, for one batch of plans.
+
+    The closed form's host path (concrete values) finds every trim once, tests it
+    (Hurwitz, feasibility) and bounds ``A₀`` for the doublings, all in one program
+    (:func:`trimmed_plans`); the propagation then reads the trims instead of finding them
+    again, and does no stability test of its own. ``trims`` has the plans' batch axes
+    and then the maneuvers'; ``noise``, the model's, the plans' batch axes.
+    """
+
+    trims: Trim
+    noise: jax.Array
+
+    checks_trims = True
+
+    @property
+    def batch_shape(self) -> tuple:
+        return self.trims.ok.shape[:-1]
+
+    def check_batch(self):
+        pass
+
+    def trim(self, velocities) -> Trim:
+        """The stored trims (of the plan whose ``velocities`` these are)."""
+        return self.trims
+
+
+@jax.jit
+def _trimmed(model, velocities):
+    trim = model.trim(velocities)
+    a0, _, _ = error_dynamics(model, velocities, trim)
+    bound = jnp.max(jnp.sum(jnp.abs(a0[..., :3, :]), -2), initial=0.0)
+    gains = jnp.broadcast_to(trim.gains, velocities.shape[:-1] + trim.gains.shape[-2:])
+    return trim._replace(gains=gains, stable=hurwitz(a0)), bound
+
+
+def trimmed_plans(model, velocities):
+    """``(TrimmedPlans, feedback bound)`` for an unbatched model at the concrete
+    ``velocities`` (P..., M, 3): see :class:`TrimmedPlans` and
+    :meth:`VehicleModel.feedback_bound`."""
+    velocities = jnp.asarray(velocities, dtype_of(model, velocities))
+    trims, bound = _trimmed(model, velocities)
+    noise = jnp.broadcast_to(model.noise, velocities.shape[:-2] + model.noise.shape)
+    return TrimmedPlans(trims, noise), float(bound)
+
+
 def check_vehicle(vehicle, where, *, unbatched=False):
     """Raise ``TypeError`` unless ``vehicle`` is a :class:`Vehicle` or a
     :class:`VehicleModel` (unbatched where asked)."""

@@ -16,7 +16,7 @@ from ._linalg import congruence, mv, pack_sym, unpack_sym
 from ._moments import RESULTS, Moments, result_code
 from ._plan import Plan, arc, compose, start_poses
 from ._transition import DEFAULT_SQUARINGS, transition
-from ._model import check_vehicle, warn_trims
+from ._model import check_vehicle, trimmed_plans, warn_trims
 
 
 def _take(table, idx):
@@ -268,18 +268,25 @@ def propagate(vehicle, plan: Plan, times, initial_mean=None, initial_cov=None,
         warn_trims(vehicle, plan, lambda: out.result != RESULTS.successful, "propagate")
         return out
     mode = time_mode(times)
+    if not (squarings is None or (isinstance(squarings, int) and squarings >= 0)):
+        raise ValueError(f"squarings must be a non-negative int or None, got {squarings!r}")
+    core, feedback = vehicle, None
+    concrete = _checks.is_concrete(*jax.tree.leaves(vehicle), plan.velocities,
+                                   plan.durations, times)
+    if concrete and vehicle.checks_trims and not vehicle_batch:
+        # A model's trims, their tests and the bound on A₀ in one program, once: the
+        # propagation reads them rather than finding the trims a second time.
+        core, feedback = trimmed_plans(vehicle, plan.velocities)
     if squarings is None:
-        if _checks.is_concrete(*jax.tree.leaves(vehicle), plan.velocities, plan.durations,
-                               times):
-            squarings = host_squarings(vehicle, plan.velocities, plan.durations, times)
+        if concrete:
+            squarings = host_squarings(vehicle, plan.velocities, plan.durations, times,
+                                       feedback)
         else:
             squarings = (DEFAULT_SQUARINGS, DEFAULT_SQUARINGS)
-    elif isinstance(squarings, int) and squarings >= 0:
-        squarings = (squarings, squarings)
     else:
-        raise ValueError(f"squarings must be a non-negative int or None, got {squarings!r}")
+        squarings = (squarings, squarings)
 
-    out = _propagate_batched(vehicle, plan.velocities, plan.durations, times, mean0, cov0,
+    out = _propagate_batched(core, plan.velocities, plan.durations, times, mean0, cov0,
                              squarings=squarings, batch=batch, dtype=jnp.dtype(dtype),
                              mode=mode)
     warn_trims(vehicle, plan, lambda: out.result != RESULTS.successful, "propagate")
