@@ -81,7 +81,7 @@ class VehicleModel:
       once, when the model is made, at every node of this grid (the LQR above, on ``θ̂``),
       stored in ``gain_table`` (n_u, n_v, n_r, m, 6), and interpolated multilinearly in
       ``ν_r`` at each trim, held constant beyond the grid's edges. A plan then costs
-      little more than with fixed gains (1.25× measured on the Otter); the design's cost is paid once per model (and is
+      little more than with fixed gains (1.1× measured on the Otter); the design's cost is paid once per model (and is
       differentiated, if the model is built inside a transformation of ``θ̂``).
       ``dataclasses.replace`` designs the table again for the new fields. Default
       ``None``: designed exactly at each trim.
