@@ -81,8 +81,9 @@ class VehicleModel:
       once, when the model is made, at every node of this grid (the LQR above, on ``θ̂``),
       stored in ``gain_table`` (n_u, n_v, n_r, m, 6), and interpolated multilinearly in
       ``ν_r`` at each trim, held constant beyond the grid's edges. A plan then costs
-      little more than with fixed gains (1.1× measured on the Otter); the design's cost is paid once per model (and is
-      differentiated, if the model is built inside a transformation of ``θ̂``).
+      little more than with fixed gains (1.1× measured on the Otter); the design's cost
+      is paid once per model (and is differentiated, if the model is built inside a
+      transformation of ``θ̂``).
       ``dataclasses.replace`` designs the table again for the new fields. Default
       ``None``: designed exactly at each trim.
 
@@ -366,10 +367,15 @@ def linear_dynamics(nu, tau, params):
     return mv(params["a"], nu) + mv(params["b"], tau)
 
 
+def _feedback_column_sums(a0):
+    """The largest column sum of ``|A₀|``'s feedback rows (the first three)."""
+    return jnp.max(jnp.sum(jnp.abs(a0[..., :3, :]), -2), initial=0.0)
+
+
 @jax.jit
 def _feedback_bound(model, velocities):
     def rows(one):
-        return jnp.max(jnp.sum(jnp.abs(error_dynamics(one, velocities)[0][..., :3, :]), -2))
+        return _feedback_column_sums(error_dynamics(one, velocities)[0])
 
     batch = model.batch_shape
     if not batch:
@@ -412,7 +418,7 @@ class TrimmedPlans:
 def _trimmed(model, velocities):
     trim = model.trim(velocities)
     a0, _, _ = error_dynamics(model, velocities, trim)
-    bound = jnp.max(jnp.sum(jnp.abs(a0[..., :3, :]), -2), initial=0.0)
+    bound = _feedback_column_sums(a0)
     gains = jnp.broadcast_to(trim.gains, velocities.shape[:-1] + trim.gains.shape[-2:])
     return trim._replace(gains=gains, stable=hurwitz(a0)), bound
 

@@ -156,7 +156,7 @@ def otter(noise=None, *, scheduled: bool | str = False, Q=None, R=None,
       designed once at the nodes of ``gain_grid`` (default ``OTTER_GAIN_GRID``: 12 speeds
       0.25–3 m/s, no sway, 11 yaw rates within ±0.5 rad/s) and
       interpolated between them, as an on-board scheduler does (a plan then costs about
-      1.25× what it costs with fixed gains; see :class:`VehicleModel`).
+      1.1× what it costs with fixed gains; see :class:`VehicleModel`).
     """
     if scheduled not in (False, True, "table"):
         raise ValueError(f"otter: scheduled must be False, True or 'table', got {scheduled!r}")
