@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 
 from ._dynamics import error_dynamics, trim_checks
-from ._linalg import congruence, mm, mv, pack_sym, unpack_sym
+from ._linalg import congruence, mm, mv, pack_sym, sandwich, unpack_sym
 from ._moments import RESULTS, result_code
 from ._nonlinear import local_drift, local_jacobian
 from ._plan import arc, compose, start_poses
@@ -98,9 +98,18 @@ def grid_schedule(a0, w, velocities, durations, num_times, squarings):
 
     # Events: every output time after 0 and every maneuver end, in time order; on ties
     # the output comes first (left limit), then the transition jump.
+    # Both lists are sorted, so each event's place is its rank in the merge: the events
+    # of its own list before it, and those of the other list strictly before it (grid
+    # times) or at or before it (ends). That is the stable argsort of the concatenation,
+    # without a sort (two sorts of 300 events per plan were a tenth of this function).
+    # Unsorted ends (negative durations) are flagged invalid by ``input_ok``.
     t_event = jnp.concatenate([grid[1:], ends])
     is_grid = jnp.concatenate([jnp.ones((num_times - 1,), bool), jnp.zeros((num,), bool)])
-    order = jnp.argsort(t_event, stable=True)
+    inverse = jnp.concatenate([
+        jnp.arange(num_times - 1) + jnp.sum(ends[None, :] < grid[1:, None], axis=-1),
+        jnp.arange(num) + jnp.sum(grid[None, 1:] <= ends[:, None], axis=-1)])
+    inverse = jnp.clip(inverse, 0, num_times + num - 2)
+    order = jnp.zeros_like(inverse).at[inverse].set(jnp.arange(num_times - 1 + num))
     t_sorted, grid_sorted = t_event[order], is_grid[order]
     # Sorted, so no step is negative; no clipping either, whose derivative at a tie (a
     # grid time on a maneuver end) would be halved.
@@ -122,7 +131,6 @@ def grid_schedule(a0, w, velocities, durations, num_times, squarings):
                                          None, w, 0.5 * lengths, squarings, integral=True)
     jumps = jnp.concatenate([velocities[1:] - velocities[:-1], jnp.zeros((1, 3), dtype)])
     jumps = jnp.concatenate([jumps, jnp.zeros_like(jumps)], axis=-1)
-    inverse = jnp.argsort(order)
     place, boundary = inverse[: num_times - 1], inverse[num_times - 1:]
     out_idx = jnp.concatenate([jnp.zeros((1,), idx.dtype), idx[place]])
     return GridSchedule(idx, kind * num + idx, h, right_b & (idx < num - 1),
@@ -198,10 +206,11 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
         new, b = mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h,
                            cov if statistical else None)
         phi, q = sched.phi[f], sched.q[f]
+        # Only the triangles are stored (pack_sym), so the products are not symmetrised.
         if b_first:
-            cov = congruence(phi, congruence(b, cov)) + q
+            cov = sandwich(phi, sandwich(b, cov)) + q
         else:
-            cov = congruence(b, congruence(phi, cov) + q)
+            cov = sandwich(b, sandwich(phi, cov) + q)
         return new - jnp.where(jump, sched.jumps[j], 0.0), cov
 
     def pair(carry, x):

@@ -53,6 +53,14 @@ def congruence(phi, sigma):
     return sym(mm(mm(phi, sigma), mt(phi)))
 
 
+def sandwich(phi, sigma):
+    """``phi @ sigma @ phiᵀ`` without re-symmetrising: for loops that keep only a
+    triangle of each result (``pack_sym``), where the rounding asymmetry of the carry
+    stays at rounding level under a contracting flow. The symmetrisation cost a tenth
+    of the extended propagation's step."""
+    return mm(mm(phi, sigma), mt(phi))
+
+
 def solve_lyapunov(a, c):
     """Solve ``a x + x aᵀ + c = 0`` for ``x`` by a Kronecker-product linear solve.
 

@@ -142,10 +142,8 @@ def design_gains(damping, input_matrix, Q, R, design_velocity):
     if _checks.is_concrete(Q, R):
         _checks.check_symmetric_psd(Q, "Q")
         _checks.check_symmetric_psd(R, "R", definite=True)
-    a, b = local_open_loop(damping.astype(dtype), input_matrix.astype(dtype),
-                           design_velocity.astype(dtype))
-    x = solve_care(a, b, Q.astype(dtype), R.astype(dtype))
-    k = jnp.linalg.solve(R.astype(dtype), b.T @ x)
+    k, a, b = _design(damping.astype(dtype), input_matrix.astype(dtype), Q.astype(dtype),
+                      R.astype(dtype), design_velocity.astype(dtype))
     if _checks.is_concrete(k):
         kn = np.asarray(k)
         closed = np.asarray(a) - np.asarray(b) @ kn
@@ -156,3 +154,17 @@ def design_gains(damping, input_matrix, Q, R, design_velocity):
                 "must be stabilisable and (A, Q) detectable."
             )
     return k
+
+
+@jax.jit
+def _design(damping, input_matrix, Q, R, design_velocity):
+    """The design of :func:`design_gains` as one compiled program: ``(K, A, B)``.
+
+    Called with concrete values, the same steps dispatched one operation at a time took
+    5.6 s here the first time in a process (each operation compiled on its own), most of
+    a notebook's first cell; under a transformation this is inlined into the caller's
+    program.
+    """
+    a, b = local_open_loop(damping, input_matrix, design_velocity)
+    x = solve_care(a, b, Q, R)
+    return jnp.linalg.solve(R, b.T @ x), a, b
