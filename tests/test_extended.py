@@ -11,7 +11,7 @@ from conftest import fully_actuated
 import uncertainty_jax as uj
 from _reference import a0_d_w, ekf_ode_moments, local_drift_np
 from uncertainty_jax._dynamics import error_dynamics
-from uncertainty_jax._nonlinear import local_drift, local_jacobian
+from uncertainty_jax._nonlinear import local_drift, local_jacobian, local_jacobian_t
 
 
 @pytest.mark.parametrize("make", [uj.towing_tank, fully_actuated,
@@ -32,6 +32,13 @@ def test_drift_linearises_to_the_papers_coefficients(make):
     e = np.array([0.05, -0.03, 0.02, 0.1, -0.2, 0.4])
     np.testing.assert_allclose(local_drift(veh, trim, vel, jnp.asarray(e)),
                                local_drift_np(veh, vel, e), atol=1e-13)
+    # The transposed Jacobian the extended step uses, against central differences of the
+    # numpy drift.
+    step = 1e-6
+    fd = np.stack([(local_drift_np(veh, vel, e + step * ei)
+                    - local_drift_np(veh, vel, e - step * ei)) / (2 * step)
+                   for ei in np.eye(6)])  # row i: ∂F/∂e_i
+    np.testing.assert_allclose(local_jacobian_t(veh, trim, vel, jnp.asarray(e)), fd, atol=1e-8)
 
 
 def test_matches_the_moment_odes_integrated_independently(tank, paper):

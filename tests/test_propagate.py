@@ -265,6 +265,19 @@ def test_batched_vehicles_broadcast_against_plans(tank, paper):
     assert rel_err(out.cov[1], 4 * np.asarray(out.cov[0])) < 1e-12
 
 
+def test_small_products_against_numpy():
+    """The unsymmetrised products of the extended step against numpy's matmul."""
+    from uncertainty_jax._linalg import sandwich, transposed_sandwich
+    rng = np.random.default_rng(4)
+    b, s = rng.normal(size=(5, 6, 6)), rng.normal(size=(5, 6, 6))
+    ref = b @ s @ np.swapaxes(b, -1, -2)
+    np.testing.assert_allclose(sandwich(jnp.asarray(b), jnp.asarray(s)), ref, rtol=1e-12,
+                               atol=1e-12)
+    np.testing.assert_allclose(transposed_sandwich(jnp.asarray(np.swapaxes(b, -1, -2)),
+                                                   jnp.asarray(s)), ref, rtol=1e-12,
+                               atol=1e-12)
+
+
 def test_packed_symmetric_round_trip_and_exact_symmetry(tank, paper):
     """The time path carries covariances as their upper triangle; the unpacked result is
     exactly symmetric and equals the input."""

@@ -37,9 +37,10 @@ import jax
 import jax.numpy as jnp
 
 from ._dynamics import error_dynamics, trim_checks
-from ._linalg import congruence, mm, mv, pack_sym, sandwich, unpack_sym
+from ._linalg import (congruence, mm, mt, mv, pack_sym, sandwich, sym,
+                      transposed_sandwich, unpack_sym)
 from ._moments import RESULTS, result_code
-from ._nonlinear import local_drift, local_jacobian
+from ._nonlinear import local_drift, local_jacobian_t
 from ._plan import arc, compose, start_poses
 from ._transition import transition
 
@@ -143,8 +144,8 @@ def mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h, cov=None):
     """One step of the mean, and the correction of the step's linearised flow; see the
     module docstring.
 
-    Returns ``(m⁺, B)``: the new mean (before any jump), and ``B = e^{hΔA}`` with
-    ``ΔA = A − A₀``, the factor that the linearised error's flow adds to the
+    Returns ``(m⁺, Bᵀ)``: the new mean (before any jump), and the transpose of
+    ``B = e^{hΔA}`` with ``ΔA = A − A₀``, the factor that the linearised error's flow adds to the
     reference-linear one. ``A`` is the Jacobian at the step's midpoint mean ``m_mid``;
     given the covariance ``cov`` (``linearization="sigma"``), it is the statistical
     linearisation ``E[∂F/∂e]`` over ``N(m_mid, Σ)`` (which by Stein's lemma makes
@@ -163,11 +164,14 @@ def mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h, cov=None):
     new = lin + mv(gg, dj + 0.5 * (n0 + n(pred)))
     mid = 0.5 * (m + new)
     if cov is None:
-        jac = local_jacobian(vehicle, trim, nu, mid)
+        jac_t = local_jacobian_t(vehicle, trim, nu, mid)
     else:
-        jac = jnp.mean(jax.vmap(lambda e: local_jacobian(vehicle, trim, nu, e))(
+        jac_t = jnp.mean(jax.vmap(lambda e: local_jacobian_t(vehicle, trim, nu, e))(
             sigma_points(mid, cov)), axis=0)
-    x = h * (jac - a)
+    # Bᵀ, from the transposed Jacobian as forward mode makes it (rows ∂F/∂e_i): the
+    # series in Aᵀ is the transposed series, and the products that use B read it in
+    # this layout without a transpose (which XLA otherwise repeated inside each).
+    x = h * (jac_t - mt(a))
     x2 = mm(x, x)
     return new, jnp.eye(6, dtype=m.dtype) + x + 0.5 * x2 + mm(x2, x) / 6.0
 
@@ -183,9 +187,10 @@ def sigma_points(mean, cov):
     return jnp.concatenate([mean + root, mean - root])
 
 
-def flow_cov(ph, b, qh, cov):
-    """``Σ ← Φ_{h/2} B (Φ_{h/2} Σ Φ_{h/2}ᵀ + Q_{h/2}) Bᵀ Φ_{h/2}ᵀ + Q_{h/2}`` (Strang)."""
-    return congruence(ph, congruence(b, congruence(ph, cov) + qh)) + qh
+def flow_cov(ph, b_t, qh, cov):
+    """``Σ ← Φ_{h/2} B (Φ_{h/2} Σ Φ_{h/2}ᵀ + Q_{h/2}) Bᵀ Φ_{h/2}ᵀ + Q_{h/2}`` (Strang),
+    given ``Bᵀ``."""
+    return congruence(ph, sym(transposed_sandwich(b_t, congruence(ph, cov) + qh))) + qh
 
 
 def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, statistical):
@@ -208,9 +213,9 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
         phi, q = sched.phi[f], sched.q[f]
         # Only the triangles are stored (pack_sym), so the products are not symmetrised.
         if b_first:
-            cov = sandwich(phi, sandwich(b, cov)) + q
+            cov = sandwich(phi, transposed_sandwich(b, cov)) + q
         else:
-            cov = sandwich(b, sandwich(phi, cov) + q)
+            cov = transposed_sandwich(b, sandwich(phi, cov) + q)
         return new - jnp.where(jump, sched.jumps[j], 0.0), cov
 
     def pair(carry, x):

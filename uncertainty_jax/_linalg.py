@@ -61,6 +61,13 @@ def sandwich(phi, sigma):
     return mm(mm(phi, sigma), mt(phi))
 
 
+def transposed_sandwich(b_t, sigma):
+    """``B Σ Bᵀ`` given ``Bᵀ`` (not symmetrised, as :func:`sandwich`), without forming
+    ``B``: the first product contracts the leading axes of ``Bᵀ`` and ``Σ``."""
+    left = jnp.sum(b_t[..., :, :, None] * sigma[..., :, None, :], axis=-3)  # B Σ
+    return mm(left, b_t)
+
+
 def solve_lyapunov(a, c):
     """Solve ``a x + x aᵀ + c = 0`` for ``x`` by a Kronecker-product linear solve.
 

@@ -68,6 +68,15 @@ def local_jacobian(vehicle, trim, nu_r, e):
     return jax.jacfwd(local_drift, argnums=3)(vehicle, trim, nu_r, e)
 
 
+def local_jacobian_t(vehicle, trim, nu_r, e):
+    """``(∂F/∂e₀)ᵀ`` at ``e`` (6, 6), as forward mode makes it: row ``i`` is the
+    derivative along ``e_i``. (Consumers that need the transpose anyway read it in this
+    layout; XLA otherwise repeated the transpose inside each product that used it.)"""
+    basis = jnp.eye(e.shape[-1], dtype=e.dtype)
+    return jax.vmap(lambda v: jax.jvp(lambda x: local_drift(vehicle, trim, nu_r, x), (e,),
+                                      (v,))[1])(basis)
+
+
 def local_velocity(nu_r, e):
     """The vehicle's velocity over ground in the reference frame, ``R(ψ_e)(ν_r + ν_e)``
     restricted to x, y (2,); the global velocity is ``J(ψ_r)`` times it."""
