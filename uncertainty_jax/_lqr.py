@@ -160,10 +160,10 @@ def design_gains(damping, input_matrix, Q, R, design_velocity):
 def _design(damping, input_matrix, Q, R, design_velocity):
     """The design of :func:`design_gains` as one compiled program: ``(K, A, B)``.
 
-    Called with concrete values, the same steps dispatched one operation at a time took
-    5.6 s here the first time in a process (each operation compiled on its own), most of
-    a notebook's first cell; under a transformation this is inlined into the caller's
-    program.
+    Called with concrete values and dispatched one operation at a time (each compiled on
+    its own), the same steps made the first ``towing_tank()`` in a process take 5.6 s
+    here, against 4.1 s now (both with JAX's own start-up, about 1 s). Under a
+    transformation this becomes part of the caller's program.
     """
     a, b = local_open_loop(damping, input_matrix, design_velocity)
     x = solve_care(a, b, Q, R)
