@@ -11,7 +11,7 @@ from conftest import fully_actuated
 import uncertainty_jax as uj
 from _reference import a0_d_w, ekf_ode_moments, local_drift_np
 from uncertainty_jax._dynamics import error_dynamics
-from uncertainty_jax._nonlinear import local_drift, local_jacobian, local_jacobian_t
+from uncertainty_jax._nonlinear import local_drift, local_jacobian_t
 
 
 @pytest.mark.parametrize("make", [uj.towing_tank, fully_actuated,
@@ -25,7 +25,7 @@ def test_drift_linearises_to_the_papers_coefficients(make):
     a0, d, _ = error_dynamics(veh, vel)
     zero = jnp.zeros(6)
     trim = veh.trim(vel)
-    np.testing.assert_allclose(local_jacobian(veh, trim, vel, zero), a0, atol=1e-12)
+    np.testing.assert_allclose(local_jacobian_t(veh, trim, vel, zero).T, a0, atol=1e-12)
     np.testing.assert_allclose(local_drift(veh, trim, vel, zero), d, atol=1e-14)
     ref_a0, ref_d, _ = a0_d_w(veh, np.asarray(vel))
     np.testing.assert_allclose(a0, ref_a0, atol=1e-12)

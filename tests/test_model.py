@@ -16,7 +16,7 @@ from scipy.optimize import least_squares
 import uncertainty_jax as uj
 from uncertainty_jax._dynamics import error_dynamics
 from uncertainty_jax._lqr import local_open_loop
-from uncertainty_jax._nonlinear import local_drift, local_jacobian
+from uncertainty_jax._nonlinear import local_drift, local_jacobian_t
 
 TURN = uj.Plan(jnp.array([[1.5, 0.0, 0.0], [1.5, 0.0, 0.15], [1.5, 0.0, 0.0]]),
                jnp.array([20.0, 10.0, 20.0]))
@@ -93,8 +93,8 @@ def test_otter_linearisation_against_finite_differences():
         np.testing.assert_allclose(a0[:3], top, rtol=1e-5, atol=1e-4)
         np.testing.assert_allclose(d[:3], _f_np(nu_r, fit.x, params), atol=1e-10)
         np.testing.assert_allclose(np.asarray(d)[[0, 2]], 0.0, atol=1e-10)  # held rows
-        np.testing.assert_allclose(local_jacobian(model, trim, jnp.asarray(nu_r), jnp.zeros(6)),
-                                   a0, atol=1e-10)
+        jac_t = local_jacobian_t(model, trim, jnp.asarray(nu_r), jnp.zeros(6))
+        np.testing.assert_allclose(jac_t.T, a0, atol=1e-10)
         np.testing.assert_allclose(local_drift(model, trim, jnp.asarray(nu_r), jnp.zeros(6)),
                                    d, atol=1e-12)
 

@@ -4,7 +4,7 @@ The paper linearises the error dynamics about the reference, ``e₀ = 0``. In a 
 mean error is not small (the towing tank's mean heading error reaches 0.23 rad in plan
 (48)), and that linearisation then misplaces the mean path and the covariance. Here
 instead, per maneuver, with ``F`` the exact local drift (:func:`._nonlinear.local_drift`)
-and ``A(e) = ∂F/∂e`` by ``jax.jacfwd``:
+and ``A(e) = ∂F/∂e`` by forward-mode autodiff:
 
     ṁ = F(m),        Σ̇ = A(m) Σ + Σ A(m)ᵀ + W,            cf. (32), (40)
 
@@ -145,8 +145,8 @@ def mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h, cov=None):
     module docstring.
 
     Returns ``(m⁺, Bᵀ)``: the new mean (before any jump), and the transpose of
-    ``B = e^{hΔA}`` with ``ΔA = A − A₀``, the factor that the linearised error's flow adds to the
-    reference-linear one. ``A`` is the Jacobian at the step's midpoint mean ``m_mid``;
+    ``B = e^{hΔA}`` with ``ΔA = A − A₀``, the factor that the linearised error's flow
+    adds to the reference-linear one. ``A`` is the Jacobian at the step's midpoint mean ``m_mid``;
     given the covariance ``cov`` (``linearization="sigma"``), it is the statistical
     linearisation ``E[∂F/∂e]`` over ``N(m_mid, Σ)`` (which by Stein's lemma makes
     ``E[F(e)(e − m)ᵀ] = E[∂F/∂e] Σ`` in the covariance equation), by the unscented
@@ -208,14 +208,14 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
 
     def one(m, cov, x, b_first):
         j, f, h, jump = x
-        new, b = mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h,
-                           cov if statistical else None)
+        new, b_t = mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h,
+                             cov if statistical else None)
         phi, q = sched.phi[f], sched.q[f]
         # Only the triangles are stored (pack_sym), so the products are not symmetrised.
         if b_first:
-            cov = sandwich(phi, transposed_sandwich(b, cov)) + q
+            cov = sandwich(phi, transposed_sandwich(b_t, cov)) + q
         else:
-            cov = transposed_sandwich(b, sandwich(phi, cov) + q)
+            cov = transposed_sandwich(b_t, sandwich(phi, cov) + q)
         return new - jnp.where(jump, sched.jumps[j], 0.0), cov
 
     def pair(carry, x):
@@ -297,10 +297,10 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
                                          integral=True)
     tables = sched._replace(phi=mm(phi_h, phi_h), g=g_h + mm(phi_h, g_h))
     rows = jnp.arange(times.shape[0])
-    new, b = jax.vmap(lambda m_, j, f, h_, c_: mean_step(
+    new, b_t = jax.vmap(lambda m_, j, f, h_, c_: mean_step(
         vehicle, trims, a0, d, velocities, tables, m_, j, f, h_,
         c_ if statistical else None))(m, idx, rows, h, cov)
-    cov = flow_cov(phi_h, b, q_h, cov)
+    cov = flow_cov(phi_h, b_t, q_h, cov)
     # The heading check covers the whole internal grid, not only the requested times.
     finite, heading = moment_checks(new, cov)
     heading = (heading[0] & jnp.all(jnp.abs(means[:, 5]) < MAX_HEADING_ERROR), heading[1])

@@ -1,7 +1,7 @@
 """The nonlinear closed loop, and its drift in reference-local coordinates.
 
 This is the model the Monte Carlo integrates (:func:`closed_loop_drift`, global frame)
-and the one the extended propagation linearises (:func:`local_drift`, by ``jax.jacfwd``),
+and the one the extended propagation linearises (:func:`local_drift`, by forward mode),
 so that both follow one definition of the plant and the controller.
 """
 
@@ -63,15 +63,11 @@ def local_drift(vehicle, trim, nu_r, e):
     return jnp.concatenate([f[:3], f[3:] - nu_r - rotating])
 
 
-def local_jacobian(vehicle, trim, nu_r, e):
-    """``∂F/∂e₀`` at ``e`` (6, 6), by forward-mode autodiff of :func:`local_drift`."""
-    return jax.jacfwd(local_drift, argnums=3)(vehicle, trim, nu_r, e)
-
-
 def local_jacobian_t(vehicle, trim, nu_r, e):
-    """``(∂F/∂e₀)ᵀ`` at ``e`` (6, 6), as forward mode makes it: row ``i`` is the
-    derivative along ``e_i``. (Consumers that need the transpose anyway read it in this
-    layout; XLA otherwise repeated the transpose inside each product that used it.)"""
+    """``(∂F/∂e₀)ᵀ`` at ``e`` (6, 6), by forward-mode autodiff of :func:`local_drift`,
+    in the layout forward mode makes it: row ``i`` is the derivative along ``e_i``. (The
+    extended step needs the transpose anyway; taken as ``jax.jacfwd``'s columns, XLA
+    repeated the transpose inside each product that used it.)"""
     basis = jnp.eye(e.shape[-1], dtype=e.dtype)
     return jax.vmap(lambda v: jax.jvp(lambda x: local_drift(vehicle, trim, nu_r, x), (e,),
                                       (v,))[1])(basis)
