@@ -120,6 +120,59 @@ def reference(uj, jax, jnp, vehicle, sc, starts, lo, hi, sway):
     return best, failed
 
 
+def random_starts(uj, rng, start, goal, count, lo, hi):
+    """The start plan and ``count`` random ones: speeds, yaw rates and durations uniform
+    within the bounds, durations scaled so that the straight-line length matches the
+    goal's distance."""
+    m = start.num_maneuvers
+    sway = np.asarray(start.velocities)[:, 1]
+    x = lo + (hi - lo) * rng.uniform(0.0, 1.0, (count, m, 3))
+    x[..., 2] = np.clip(x[..., 2] / x[..., 2].sum(-1, keepdims=True)
+                        * np.hypot(*goal) / x[..., 0].mean(-1, keepdims=True), lo[2], hi[2])
+    rand_vel = np.stack([x[..., 0], np.broadcast_to(sway, (count, m)), x[..., 1]], -1)
+    return uj.Plan(np.concatenate([np.asarray(start.velocities)[None], rand_vel]),
+                   np.concatenate([np.asarray(start.durations)[None], x[..., 2]]))
+
+
+def batch_scaling(uj, vehicle, sc, rng, count, lo, hi, one_wall):
+    """``count`` starts in one ``tune_plans`` call (lockstep, one batched program) against
+    the same starts tuned one after another by ``tune_plan`` (the single-start program)."""
+    starts = random_starts(uj, rng, sc["start"], sc["goal"], count - 1, lo, hi)
+    args = (vehicle, starts, sc["obstacles"], sc["goal"], sc["tol"], sc["min_pass"])
+    t = time.perf_counter()
+    uj.tune_plans(*args, **BOUNDS, progress=False)
+    first = time.perf_counter() - t
+    walls = []
+    for _ in range(2):
+        t = time.perf_counter()
+        _, info = uj.tune_plans(*args, **BOUNDS, progress=False)
+        walls.append(time.perf_counter() - t)
+    t = time.perf_counter()
+    loop = []
+    for b in range(count):
+        _, one = uj.tune_plan(vehicle, uj.Plan(starts.velocities[b], starts.durations[b]),
+                              sc["obstacles"], sc["goal"], sc["tol"], sc["min_pass"], **BOUNDS)
+        loop.append(one)
+    loop_wall = time.perf_counter() - t
+    best = info["best"]
+    out = {"scenario": sc["name"], "starts": count, "first_call_s": first,
+           "wall_s": float(np.median(walls)), "walls_s": walls,
+           "loop_wall_s": loop_wall, "one_start_wall_s": one_wall,
+           "ratio_to_one_start": float(np.median(walls)) / one_wall,
+           "ratio_to_loop": float(np.median(walls)) / loop_wall,
+           "iterations_max": int(np.max(info["iterations"])),
+           "iterations_mean": float(np.mean(info["iterations"])),
+           "feasible": int(np.sum(info["feasible"])),
+           "converged": int(np.sum(info["converged"])),
+           "best_total_time": float(info["objective"][best]),
+           "loop_best_total_time": float(min(o["objective"] for o in loop if o["feasible"]))}
+    print(f"{count} starts: tune_plans {out['wall_s']:.1f} s (first {first:.0f} s), "
+          f"{out['ratio_to_one_start']:.1f}x one start ({one_wall:.2f} s); a loop of "
+          f"tune_plan {loop_wall:.1f} s; best {out['best_total_time']:.4f} s "
+          f"(loop {out['loop_best_total_time']:.4f} s)", flush=True)
+    return out
+
+
 def check(uj, vehicle, plan, sc):
     """P_pass, goal distance and heading error of a plan, from the public functions."""
     p = float(uj.pass_probability(vehicle, plan, sc["obstacles"], num_times=151))
@@ -133,6 +186,8 @@ def check(uj, vehicle, plan, sc):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--random", type=int, default=6, help="random starts")
+    parser.add_argument("--batch", type=int, default=32,
+                        help="starts of the batch-scaling run (0: none)")
     add_suite_args(parser, "tuning")
     args = parser.parse_args(argv)
     jax, jnp, dtype = setup_jax(args.dtype)
@@ -141,7 +196,7 @@ def main(argv=None):
     vehicle = uj.towing_tank()
     table = scenarios(uj)
     if args.quick:
-        table, args.random = table[:1], 1
+        table, args.random, args.batch = table[:1], 1, min(args.batch, 2)
     lo = np.array([BOUNDS["speed_bounds"][0], BOUNDS["yaw_rate_bounds"][0],
                    BOUNDS["duration_bounds"][0]])
     hi = np.array([BOUNDS["speed_bounds"][1], BOUNDS["yaw_rate_bounds"][1],
@@ -163,14 +218,11 @@ def main(argv=None):
         sway = np.asarray(start.velocities)[:, 1]
         # Random starts: speeds, yaw rates and durations uniform within the bounds, with
         # durations scaled so that the straight-line length matches the goal's distance.
-        z_rand = rng.uniform(0.0, 1.0, (args.random, m, 3))
-        x = lo + (hi - lo) * z_rand
-        x[..., 2] = np.clip(x[..., 2] / x[..., 2].sum(-1, keepdims=True)
-                            * np.hypot(*sc["goal"]) / x[..., 0].mean(-1, keepdims=True),
-                            lo[2], hi[2])
-        rand_vel = np.stack([x[..., 0], np.broadcast_to(sway, (args.random, m)), x[..., 1]], -1)
-        starts = uj.Plan(np.concatenate([np.asarray(start.velocities)[None], rand_vel]),
-                         np.concatenate([np.asarray(start.durations)[None], x[..., 2]]))
+        starts = random_starts(uj, rng, start, sc["goal"], args.random, lo, hi)
+        t = time.perf_counter()
+        multi, minfo = uj.tune_plans(vehicle, starts, sc["obstacles"], sc["goal"], sc["tol"],
+                                     sc["min_pass"], **kw)
+        multi_first = time.perf_counter() - t
         t = time.perf_counter()
         multi, minfo = uj.tune_plans(vehicle, starts, sc["obstacles"], sc["goal"], sc["tol"],
                                      sc["min_pass"], **kw)
@@ -199,7 +251,7 @@ def main(argv=None):
                               "total_time": float(minfo["objective"][best]),
                               "feasible": int(np.sum(minfo["feasible"])),
                               "converged": int(np.sum(minfo["converged"])),
-                              "wall_s": multi_wall},
+                              "wall_s": multi_wall, "first_call_s": multi_first},
                "reference": {"total_time": None if ref is None else ref[0],
                              "starts": len(ref_starts), "failed_starts": ref_failed,
                              "wall_s": ref_wall}}
@@ -212,7 +264,10 @@ def main(argv=None):
               f"{wall:.2f} s, first {first:.1f} s); tune_plans "
               f"{row['tune_plans']['total_time']:.3f} s ({multi_wall:.1f} s); reference "
               f"{'none' if ref is None else f'{ref[0]:.3f}'} s ({ref_wall:.0f} s)", flush=True)
-    write_json(args.out, {"benchmark": "tuning", **environment(dtype), "results": rows})
+    batch = batch_scaling(uj, vehicle, table[0], rng, args.batch, lo, hi,
+                          rows[0]["tune_plan"]["wall_s"]) if args.batch > 1 else None
+    write_json(args.out, {"benchmark": "tuning", **environment(dtype), "results": rows,
+                          "batch": batch})
 
 
 if __name__ == "__main__":

@@ -206,7 +206,8 @@ def test_readme_python_examples_run():
 
 @pytest.mark.slow
 def test_tuning_benchmark_quick(tmp_path):
-    rows = _run_quick(tmp_path, "tuning")["results"]
+    data = _run_quick(tmp_path, "tuning")
+    rows = data["results"]
     assert len(rows) == 1
     row = rows[0]
     ours, ref = row["tune_plan"], row["reference"]
@@ -216,3 +217,7 @@ def test_tuning_benchmark_quick(tmp_path):
     assert ours["p_pass"] >= row["min_pass"] - 1e-3
     assert ours["goal_distance"] <= row["goal_tolerance"] * (1 + 1e-3)
     assert row["tune_plans"]["starts"] == 2 and row["tune_plans"]["feasible"] >= 1
+    # The batch of starts in lockstep against the same starts tuned one by one.
+    batch = data["batch"]
+    assert batch["starts"] == 2 and batch["feasible"] >= 1
+    assert batch["best_total_time"] == pytest.approx(batch["loop_best_total_time"], rel=1e-3)

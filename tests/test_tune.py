@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import uncertainty_jax as uj
+from uncertainty_jax._batching import _NoBar
 
 WALL = uj.Segment([4.455, 0.0], [4.455, 2.5])
 GOAL = np.array([1.315, 3.957])  # where plan (48) ends
@@ -66,15 +67,23 @@ def test_many_starts_in_one_call_and_an_infeasible_goal(tank, paper):
     vel = np.asarray(paper.velocities)
     starts = uj.Plan(np.stack([vel, vel * np.array([1.1, 1.0, 0.9])]),
                      np.stack([np.asarray(paper.durations), np.asarray(paper.durations) * 0.8]))
-    tuned, info = uj.tune_plans(tank, starts, [WALL], GOAL, 0.2, 0.95, steps=60)
+    tuned, info = uj.tune_plans(tank, starts, [WALL], GOAL, 0.2, 0.95)
     assert tuned.batch_shape == (2,) and info["objective"].shape == (2,)
     assert len(info["history"]) == 2 and info["best"] in (0, 1)
     best = info["best"]
     assert info["feasible"][best]
     assert info["objective"][best] == min(o for o, f in zip(info["objective"],
                                                             info["feasible"]) if f)
-    one, one_info = uj.tune_plan(tank, paper, [WALL], GOAL, 0.2, 0.95, steps=60)
-    np.testing.assert_allclose(one.durations, tuned.durations[0], rtol=1e-9)
+    # The lockstep batch against a plain loop of single tunes from the same starts. The
+    # batched program's rows agree with the single one's to rounding, not bit for bit, and
+    # SLSQP amplifies rounding along the optimum's flat directions (the durations of
+    # equally short plans differ), so the comparison is of the optimal times.
+    for b in range(2):
+        one, one_info = uj.tune_plan(tank, uj.Plan(starts.velocities[b], starts.durations[b]),
+                                     [WALL], GOAL, 0.2, 0.95)
+        assert one_info["converged"] and info["converged"][b]
+        assert info["objective"][b] == pytest.approx(one_info["objective"], rel=1e-6)
+        assert float(tuned.total_duration[b]) == pytest.approx(info["objective"][b])
     # 45 m away at most 0.5 m/s for 3 x 30 s: unreachable. The least-violating plan comes
     # back, flagged, finite, within its bounds; nothing raises.
     far, far_info = uj.tune_plan(tank, paper, [WALL], [60.0, 0.0], 0.2, 0.95, steps=40)
@@ -109,3 +118,66 @@ def test_bad_input(tank, paper):
     with pytest.raises(TypeError, match="plan must be one"):
         uj.tune_plan(tank, uj.Plan(paper.velocities[None], paper.durations[None]), [WALL],
                      [1.0, 4.0], 0.2, 0.9)
+
+
+class _Recorder:
+    """A fake batched program: answers every row with ``(2 z, Σ z)`` and records the
+    points of each batched call."""
+
+    def __init__(self, fail_on_call=None):
+        self.calls, self.fail_on_call = [], fail_on_call
+
+    def __call__(self, z):
+        self.calls.append(np.array(z))
+        if self.fail_on_call == len(self.calls):
+            raise FloatingPointError("program failed")
+        return 2.0 * z, z.sum(-1)
+
+
+def test_lockstep_batches_the_starts_requests():
+    from uncertainty_jax._tune import _Lockstep
+
+    count, rows = 5, 8
+    program = _Recorder()
+    z0 = np.zeros((rows, 2))
+
+    def solve(b, evaluate):
+        # Start b asks for b + 1 points, each twice (the second from the cache).
+        out = []
+        for k in range(b + 1):
+            z = np.array([b, k], float)
+            out.append(evaluate(z))
+            assert evaluate(z) is out[-1]
+        return out
+
+    results = _Lockstep(program, z0, count, _NoBar()).run(solve)
+    for b, answers in enumerate(results):
+        for k, (twice, total) in enumerate(answers):
+            np.testing.assert_array_equal(twice, [2 * b, 2 * k])
+            assert total == b + k
+    # One batched call per round: as many as the longest start's requests, each with
+    # every running start's newest point and the finished starts' last ones.
+    assert len(program.calls) == count
+    for k, z in enumerate(program.calls):
+        for b in range(count):
+            np.testing.assert_array_equal(z[b], [b, min(k, b)])
+        np.testing.assert_array_equal(z[count:], 0.0)
+
+
+@pytest.mark.parametrize("where", ["start", "program"])
+def test_lockstep_stops_every_start_on_an_error(where):
+    from uncertainty_jax._tune import _Lockstep
+
+    program = _Recorder(fail_on_call=3 if where == "program" else None)
+
+    def solve(b, evaluate):
+        for k in range(10):
+            if where == "start" and b == 1 and k == 2:
+                raise ArithmeticError("start failed")
+            evaluate(np.array([b, k], float))
+        return b
+
+    error = ArithmeticError if where == "start" else FloatingPointError
+    with pytest.raises(error, match="failed"):
+        _Lockstep(program, np.zeros((4, 2)), 4, _NoBar()).run(solve)
+    assert len(program.calls) <= 3  # nobody went on after the error

@@ -119,3 +119,25 @@ def with_progress(items, show, **kwargs):
     from tqdm.auto import tqdm
 
     return tqdm(items, **kwargs)
+
+
+class _NoBar:
+    def update(self, n=1):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def progress_bar(total, show, **kwargs):
+    """A tqdm bar of ``total`` steps to ``update`` by hand (a context manager), or one
+    that shows nothing when not ``show``; tqdm imported only then, as in
+    :func:`with_progress`."""
+    if not show:
+        return _NoBar()
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, **kwargs)

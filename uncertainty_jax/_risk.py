@@ -124,8 +124,11 @@ def pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squa
                   batch, dtype, num_times, estimator, log_failure, linearization="mean"):
     vehicle, vehicle_batched, *rows = flat_inputs(vehicle, velocities, durations, mean0,
                                                   cov0, batch, dtype)
-    risk = _pass_rows(vehicle, *rows, obstacles, vehicle_batched, squarings, num_times,
-                      estimator, log_failure, linearization)
+    args = (vehicle, *rows, obstacles, vehicle_batched, squarings, num_times, estimator,
+            log_failure, linearization)
+    # A batch that fits one block is the plain vmap: no loop, and no custom JVP whose
+    # rule would trace the whole program a second time under differentiation.
+    risk = _pass_vmapped(*args) if rows[0].shape[0] <= _BLOCK else _pass_rows(*args)
     return risk.reshape(batch)
 
 

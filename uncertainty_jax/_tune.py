@@ -12,20 +12,27 @@ The problem, in the box-normalised variables ``z = (x − lo)/(hi − lo) ∈ [0
 ``P_pass`` is :func:`pass_probability` with ``log_failure=True`` (accurate where
 ``P_pass ≈ 1``), the end pose the exact reference's. The constraints and their Jacobians
 come from one jitted program (reverse mode through the risk, forward mode through the
-closed-form end pose), shared by every start of the same shape; scipy's SLSQP (Kraft's
-sequential least squares QP) solves the problem on the host from each start.
+closed-form end pose), vmapped over the starts; scipy's SLSQP (Kraft's sequential least
+squares QP) solves the problem on the host from each start.
+
+The starts run in lockstep: each start's SLSQP runs in its own host thread, and its
+requests for the constraints at a new point wait until every start still running has
+asked (or finished); one batched call of the program then answers them all. So ``B``
+starts cost one compiled program and as many batched calls as the longest start takes
+iterations, not ``B`` times the calls of one start.
 """
 
 from __future__ import annotations
 
 import functools
+import threading
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._batching import host_squarings, with_progress
+from ._batching import host_squarings, progress_bar
 from ._obstacles import cast_obstacles, check_obstacles
 from ._plan import Plan, arc, compose, start_poses
 from ._risk import pass_batched
@@ -35,8 +42,8 @@ from ._model import check_vehicle
 #: Slack on the constraints when a result is called feasible: P_pass may fall short of
 #: ``min_pass`` by this much, the goal distance may exceed its tolerance by this fraction.
 FEASIBILITY_SLACK = 1e-3
-#: A local optimum is reported converged when SLSQP succeeds and the projected gradient of
-#: the Lagrangian (in the normalised variables, objective T/T₀) is below this.
+#: A feasible result is reported converged (a local optimum) when the projected gradient
+#: of the Lagrangian (in the normalised variables, objective T/T₀) is below this.
 KKT_TOLERANCE = 1e-4
 
 
@@ -53,6 +60,16 @@ def _unpack(z, lo, hi, sway):
 @functools.partial(jax.jit, static_argnames=("squarings", "num_times", "has_heading"))
 def _evaluate(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, log_allowed, tol2,
               heading_scale, *, squarings, num_times, has_heading):
+    """:func:`_evaluate_one` over the starts: ``z`` (B, 3M), ``sway`` (B, M), ``t0`` (B,);
+    every output gains the leading axis B."""
+    return jax.vmap(lambda zz, ss, tt: _evaluate_one(
+        zz, vehicle, obstacles, goal, heading, lo, hi, ss, tt, log_allowed, tol2,
+        heading_scale, squarings=squarings, num_times=num_times,
+        has_heading=has_heading))(z, sway, t0)
+
+
+def _evaluate_one(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, log_allowed, tol2,
+                  heading_scale, *, squarings, num_times, has_heading):
     """``(objective, its gradient, constraints (C,), their Jacobian (C, 3M), log_fail,
     end pose (3,))``."""
     dtype = z.dtype
@@ -119,6 +136,12 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     """Tune many starting plans: each to a local optimum of the problem in the module
     docstring (SLSQP on the jitted constraint program); every result, and the best.
 
+    The starts run in lockstep (module docstring): one compiled program, vmapped over the
+    starts padded to a power of two (1, 2, 4, 8, ... rows; each such size compiles once
+    per obstacle list's shape), called once per round of the starts' requests. On a CPU a
+    row still costs most of a single start's evaluation, so a batch is cheaper than a loop
+    of :func:`tune_plan` by what vectorising the rows gains (``benchmarks/tuning.py``).
+
     **Arguments:**
 
     - ``vehicle``: one (unbatched) :class:`Vehicle` or :class:`VehicleModel`.
@@ -139,8 +162,9 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     - ``objective`` (total time), ``p_pass``, ``goal_distance``, ``heading_error``;
     - ``feasible``: ``P_pass >= min_pass − 10⁻³``, the goal within ``goal_tolerance``
       (+0.1 %) and, if asked, the heading within its tolerance;
-    - ``converged``: SLSQP reported success, the result is feasible and the projected
-      gradient of the Lagrangian, ``kkt_residual``, is below ``KKT_TOLERANCE``;
+    - ``converged``: the result is feasible and the projected gradient of the
+      Lagrangian, ``kkt_residual``, is below ``KKT_TOLERANCE`` (whatever SLSQP's reason
+      for stopping, in ``message``: at an optimum it often reports a failed line search);
     - ``violation``: the largest scaled constraint violation (0 where feasible);
       ``message``: SLSQP's reason for stopping; ``iterations``;
     - ``history``: per start, a dict of per-iteration lists ``objective``, ``p_pass``,
@@ -214,16 +238,25 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
                   tol2=as_dtype(tol2), heading_scale=as_dtype(heading_scale))
     static = dict(squarings=squarings, num_times=int(num_times), has_heading=has_heading)
 
-    results = []
+    x0 = np.clip(np.stack([vel0[:, :, 0], vel0[:, :, 2], dur0], -1), lo, hi)  # (B, M, 3)
+    t0 = np.sum(x0[:, :, 2], -1)
+    z0 = ((x0 - lo) / (hi - lo)).reshape(count, -1)
+    # Rows of the batched program: the starts, padded to a power of two with copies of the
+    # first, so that nearby numbers of starts share one compiled program.
+    rows = 1 << (count - 1).bit_length()
+    pad = lambda x: np.concatenate([x, np.repeat(x[:1], rows - count, 0)])  # noqa: E731
+    sway_rows, t0_rows = as_dtype(pad(sway)), as_dtype(pad(t0))
+
+    def evaluate_rows(z):
+        out = _evaluate(as_dtype(z), sway=sway_rows, t0=t0_rows, **consts, **static)
+        return tuple(np.asarray(v, np.float64) for v in out)
+
     show = count >= 8 if progress is None else bool(progress)
-    for b in with_progress(range(count), show, desc="tune_plans", unit="start"):
-        x0 = np.clip(np.stack([vel0[b, :, 0], vel0[b, :, 2], dur0[b]], -1), lo, hi)
-        t0 = float(np.sum(x0[:, 2]))
-        evaluate = _cached(lambda z, b=b, t0=t0: _evaluate(
-            as_dtype(z), sway=as_dtype(sway[b]), t0=as_dtype(t0), **consts, **static))
-        results.append(_solve(minimize, evaluate, ((x0 - lo) / (hi - lo)).ravel(), steps,
-                              lo, hi, sway[b], goal, float(goal_tolerance),
-                              float(min_pass), goal_heading, heading_tolerance))
+    with progress_bar(count, show, desc="tune_plans", unit="start") as bar:
+        results = _Lockstep(evaluate_rows, pad(z0), count, bar).run(
+            lambda b, evaluate: _solve(minimize, evaluate, z0[b], steps, lo, hi, sway[b],
+                                       goal, float(goal_tolerance), float(min_pass),
+                                       goal_heading, heading_tolerance))
     vel = np.stack([r["velocities"] for r in results])
     dur = np.stack([r["durations"] for r in results])
     keys = ("objective", "p_pass", "goal_distance", "heading_error", "feasible", "converged",
@@ -235,6 +268,90 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     info["best"] = int(np.argmin(score)) if np.isfinite(score).any() \
         else int(np.argmin(info["violation"]))
     return Plan(jnp.asarray(vel, dtype), jnp.asarray(dur, dtype)), info
+
+
+class _Lockstep:
+    """Run ``solve(b, evaluate)`` for every start ``b`` in its own thread, answering the
+    starts' ``evaluate(z)`` requests together in batched calls of ``evaluate_rows``.
+
+    A batched call is made once every start still running has asked for a point (a
+    finished start's row keeps its last point). Each start sees exactly the values the
+    program gives its row, so its result does not depend on the other starts. An error in
+    a start or in the program stops every start and is raised on the calling thread.
+    """
+
+    def __init__(self, evaluate_rows, z_rows, count, bar):
+        self._evaluate_rows = evaluate_rows
+        self._z = np.array(z_rows, np.float64)
+        self._count = count
+        self._bar = bar
+        self._cond = threading.Condition()
+        self._asked = {}    # start -> the point it waits on
+        self._answers = {}  # start -> the program's outputs for its row
+        self._running = set(range(count))
+        self._failed = None
+
+    def _ask(self, b, z):
+        with self._cond:
+            self._asked[b] = np.array(z, np.float64)
+            self._cond.notify_all()
+            self._cond.wait_for(lambda: b in self._answers or self._failed is not None)
+            if b not in self._answers:
+                raise _Stopped
+            return self._answers.pop(b)
+
+    def run(self, solve):
+        results = [None] * self._count
+
+        def work(b):
+            try:
+                results[b] = solve(b, _cached(lambda z: self._ask(b, z)))
+            except _Stopped:
+                pass
+            except BaseException as exc:
+                with self._cond:
+                    self._failed = self._failed or exc
+            finally:
+                with self._cond:
+                    self._running.discard(b)
+                    self._cond.notify_all()
+                self._bar.update(1)
+
+        threads = [threading.Thread(target=work, args=(b,), daemon=True,
+                                    name=f"tune_plans-{b}") for b in range(self._count)]
+        for t in threads:
+            t.start()
+        try:
+            while True:
+                with self._cond:
+                    self._cond.wait_for(lambda: self._failed is not None
+                                        or set(self._asked) >= self._running)
+                    if self._failed is not None or not self._running:
+                        break
+                    asked, self._asked = self._asked, {}
+                    for b, z in asked.items():
+                        self._z[b] = z
+                    z = self._z.copy()
+                out = self._evaluate_rows(z)
+                with self._cond:
+                    for b in asked:
+                        self._answers[b] = tuple(v[b] for v in out)
+                    self._cond.notify_all()
+        except BaseException as exc:  # the program failed, or the user interrupted
+            with self._cond:
+                self._failed = self._failed or exc
+                self._cond.notify_all()
+            raise
+        finally:
+            for t in threads:
+                t.join()
+        if self._failed is not None:
+            raise self._failed
+        return results
+
+
+class _Stopped(Exception):
+    """Raised in a start's thread when the lockstep stops on an error elsewhere."""
 
 
 def _cached(fn):
@@ -298,8 +415,10 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
     else:
         z_out = final
     out["kkt_residual"] = _kkt_residual(evaluate, z_out) if z_out is not None else np.inf
-    out["converged"] = bool(res.success and out["feasible"]
-                            and out["kkt_residual"] <= KKT_TOLERANCE)
+    # Converged is judged by the KKT residual, not by SLSQP's exit: at an optimum SLSQP
+    # often ends with "Positive directional derivative for linesearch" (rounding defeats
+    # its line search there), and the batch's rows differ from a single start's by rounding.
+    out["converged"] = bool(out["feasible"] and out["kkt_residual"] <= KKT_TOLERANCE)
     out["message"] = str(res.message)
     out["iterations"] = int(res.nit)
     iterates = [judge(*it) for it in seen[:-1]]
