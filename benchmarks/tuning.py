@@ -214,10 +214,7 @@ def main(argv=None):
         tuned, info = uj.tune_plan(vehicle, start, sc["obstacles"], sc["goal"], sc["tol"],
                                    sc["min_pass"], **kw)
         wall = time.perf_counter() - t
-        m = start.num_maneuvers
         sway = np.asarray(start.velocities)[:, 1]
-        # Random starts: speeds, yaw rates and durations uniform within the bounds, with
-        # durations scaled so that the straight-line length matches the goal's distance.
         starts = random_starts(uj, rng, start, sc["goal"], args.random, lo, hi)
         t = time.perf_counter()
         multi, minfo = uj.tune_plans(vehicle, starts, sc["obstacles"], sc["goal"], sc["tol"],

@@ -2,7 +2,6 @@ import control
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 import uncertainty_jax as uj
 from _reference import a0_d_w, expm_loop_final, ode_moments, y2y1_cov

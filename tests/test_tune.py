@@ -164,6 +164,30 @@ def test_lockstep_batches_the_starts_requests():
         np.testing.assert_array_equal(z[count:], 0.0)
 
 
+def test_lockstep_sends_the_stragglers_row_by_row():
+    from uncertainty_jax._tune import _Lockstep
+
+    count = 4
+    batch, single = _Recorder(), []
+
+    def one(z, b):
+        single.append((b, np.array(z)))
+        return 2.0 * z, z.sum(-1)
+
+    def solve(b, evaluate):
+        # Start b asks for 3 + 4 b points: the last ones run alone.
+        return [evaluate(np.array([b, k], float)) for k in range(3 + 4 * b)]
+
+    results = _Lockstep(batch, np.zeros((count, 2)), count, _NoBar(), one, tail=1).run(solve)
+    for b, answers in enumerate(results):
+        for k, (twice, total) in enumerate(answers):
+            np.testing.assert_array_equal(twice, [2 * b, 2 * k])
+            assert total == b + k
+    # Batched while two or more starts ask, then only the last start, row by row.
+    assert len(batch.calls) == 11 and len(single) == 4
+    assert all(b == 3 and z.shape == (1, 2) for b, z in single)
+
+
 @pytest.mark.parametrize("where", ["start", "program"])
 def test_lockstep_stops_every_start_on_an_error(where):
     from uncertainty_jax._tune import _Lockstep

@@ -247,16 +247,26 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     pad = lambda x: np.concatenate([x, np.repeat(x[:1], rows - count, 0)])  # noqa: E731
     sway_rows, t0_rows = as_dtype(pad(sway)), as_dtype(pad(t0))
 
-    def evaluate_rows(z):
+    def evaluate_rows(z, sway_rows=sway_rows, t0_rows=t0_rows):
         out = _evaluate(as_dtype(z), sway=sway_rows, t0=t0_rows, **consts, **static)
         return tuple(np.asarray(v, np.float64) for v in out)
 
+    def evaluate_one(z, b):
+        return evaluate_rows(z, sway_rows[b:b + 1], t0_rows[b:b + 1])
+
+    # Stragglers go row by row through the one-row program only where this process has
+    # compiled it (a tune of the same shape ran before): compiling it for them costs more
+    # than it saves within one call (benchmarks/README.md).
+    shape_key = _shape_key(consts, static, m)
+    tail = max(1, rows // 4) if rows >= 4 and shape_key in _ONE_ROW_COMPILED else 0
     show = count >= 8 if progress is None else bool(progress)
     with progress_bar(count, show, desc="tune_plans", unit="start") as bar:
-        results = _Lockstep(evaluate_rows, pad(z0), count, bar).run(
+        results = _Lockstep(evaluate_rows, pad(z0), count, bar, evaluate_one, tail).run(
             lambda b, evaluate: _solve(minimize, evaluate, z0[b], steps, lo, hi, sway[b],
                                        goal, float(goal_tolerance), float(min_pass),
                                        goal_heading, heading_tolerance))
+    if rows == 1:
+        _ONE_ROW_COMPILED.add(shape_key)
     vel = np.stack([r["velocities"] for r in results])
     dur = np.stack([r["durations"] for r in results])
     keys = ("objective", "p_pass", "goal_distance", "heading_error", "feasible", "converged",
@@ -270,18 +280,34 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     return Plan(jnp.asarray(vel, dtype), jnp.asarray(dur, dtype)), info
 
 
+#: The shapes (``_shape_key``) whose one-row program has run in this process.
+_ONE_ROW_COMPILED = set()
+
+
+def _shape_key(consts, static, num_maneuvers):
+    """What decides which compiled program a tune runs, short of its number of rows."""
+    leaves, tree = jax.tree.flatten(consts)
+    return (tree, tuple((np.shape(x), np.asarray(x).dtype.str) for x in leaves),
+            tuple(sorted(static.items())), num_maneuvers)
+
+
 class _Lockstep:
     """Run ``solve(b, evaluate)`` for every start ``b`` in its own thread, answering the
     starts' ``evaluate(z)`` requests together in batched calls of ``evaluate_rows``.
 
     A batched call is made once every start still running has asked for a point (a
     finished start's row keeps its last point). Each start sees exactly the values the
-    program gives its row, so its result does not depend on the other starts. An error in
-    a start or in the program stops every start and is raised on the calling thread.
+    program gives its row, so its result does not depend on the other starts. Once at
+    most ``tail`` starts are left, their rows go one by one through ``evaluate_one`` (the
+    one-row program), so that a start that needs many more iterations than the others
+    does not keep the whole batch running. An error in a start or in the program stops
+    every start and is raised on the calling thread.
     """
 
-    def __init__(self, evaluate_rows, z_rows, count, bar):
+    def __init__(self, evaluate_rows, z_rows, count, bar, evaluate_one=None, tail=0):
         self._evaluate_rows = evaluate_rows
+        self._evaluate_one = evaluate_one
+        self._tail = tail
         self._z = np.array(z_rows, np.float64)
         self._count = count
         self._bar = bar
@@ -332,10 +358,15 @@ class _Lockstep:
                     for b, z in asked.items():
                         self._z[b] = z
                     z = self._z.copy()
-                out = self._evaluate_rows(z)
+                if self._evaluate_one is not None and len(asked) <= self._tail:
+                    # A few stragglers: one row each costs less than the whole batch.
+                    answers = {b: tuple(v[0] for v in self._evaluate_one(z[b:b + 1], b))
+                               for b in asked}
+                else:
+                    out = self._evaluate_rows(z)
+                    answers = {b: tuple(v[b] for v in out) for b in asked}
                 with self._cond:
-                    for b in asked:
-                        self._answers[b] = tuple(v[b] for v in out)
+                    self._answers.update(answers)
                     self._cond.notify_all()
         except BaseException as exc:  # the program failed, or the user interrupted
             with self._cond:
