@@ -7,13 +7,16 @@ Three results per scenario, on the same functions:
 - **tune_plan** from the start plan alone (SLSQP on the library's jitted constraint
   program): total time, P_pass, goal distance, whether it converged (KKT residual), wall
   time after compilation and the first call's time;
-- **tune_plans** from the start plan and ``--random`` random starts in one call;
+- **tune_plans** from the start plan and ``--random`` random starts in one call (its
+  first call, which compiles the batch's program, and a second one);
 - **reference**: scipy's ``trust-constr`` (a trust-region interior-point method, not
   SLSQP), written here against the public ``pass_probability`` and ``jax.grad``, started
   from the start plan, from ``tune_plan``'s result and from the random starts; the best
   feasible result is kept.
 
-The constraints of every result are re-checked with the public functions.
+The constraints of every result are re-checked with the public functions. Last, on the
+first scenario, ``--batch`` starts (32) in one ``tune_plans`` call against one start and
+against a loop of ``tune_plan`` over the same starts (wall times after compilation).
 
     python benchmarks/tuning.py            # writes benchmarks/results/tuning.json
     python benchmarks/tuning.py --quick

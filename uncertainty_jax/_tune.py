@@ -18,8 +18,8 @@ squares QP) solves the problem on the host from each start.
 The starts run in lockstep: each start's SLSQP runs in its own host thread, and its
 requests for the constraints at a new point wait until every start still running has
 asked (or finished); one batched call of the program then answers them all. So ``B``
-starts cost one compiled program and as many batched calls as the longest start takes
-iterations, not ``B`` times the calls of one start.
+starts cost one compiled program and as many batched calls as the longest start asks
+for points, not ``B`` times the calls of one start.
 """
 
 from __future__ import annotations
@@ -296,12 +296,13 @@ class _Lockstep:
     starts' ``evaluate(z)`` requests together in batched calls of ``evaluate_rows``.
 
     A batched call is made once every start still running has asked for a point (a
-    finished start's row keeps its last point). Each start sees exactly the values the
-    program gives its row, so its result does not depend on the other starts. Once at
-    most ``tail`` starts are left, their rows go one by one through ``evaluate_one`` (the
-    one-row program), so that a start that needs many more iterations than the others
-    does not keep the whole batch running. An error in a start or in the program stops
-    every start and is raised on the calling thread.
+    finished start's row keeps its last point). Each start sees the values the program
+    gives its row, which do not depend on the other rows' points. Once at most ``tail``
+    starts are left, their rows go one by one through ``evaluate_one`` (the one-row
+    program), so that a start that needs many more iterations than the others does not
+    keep the whole batch running; its values then differ from the batch's by rounding,
+    and when that happens depends on when the others finish. An error in a start or in
+    the program stops every start and is raised on the calling thread.
     """
 
     def __init__(self, evaluate_rows, z_rows, count, bar, evaluate_one=None, tail=0):
