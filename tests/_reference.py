@@ -224,49 +224,66 @@ def local_drift_np(vehicle, vel, e):
 
 def ekf_ode_moments(vehicle, velocities, durations, times, rtol=1e-10, atol=1e-14,
                     sigma=False):
-    """The extended (mean-path) moment ODEs integrated with solve_ivp: ṁ = F(m),
-    Σ̇ = A(m)Σ + ΣA(m)ᵀ + W with A by central differences of :func:`local_drift_np`,
-    maneuver by maneuver with (44)-(45). With ``sigma``, A is the average of those
-    Jacobians over the 12 points ``m ± √(6 λᵢ) vᵢ`` on Σ's principal axes. ``times``
-    sorted. Returns mean (K, 6), cov."""
+    """The extended (mean-path) moment ODEs integrated with solve_ivp: the noise-free
+    path ṁ = F(m), Σ̇ = A(m)Σ + ΣA(m)ᵀ + W with A by central differences of
+    :func:`local_drift_np`, and the mean's correction δ̇ = Aδ + c, c ≈ ½ tr(∂²F(m)Σ) by
+    central second differences at √3 along the columns of numpy's Cholesky factor of Σ,
+    maneuver by maneuver
+    with (44)-(45). With ``sigma``, A is the average of those Jacobians over the 12
+    points ``m ± √(6 λᵢ) vᵢ`` on Σ's principal axes. ``times`` sorted. Returns the mean
+    ``m + δ`` (K, 6), and the covariance."""
     w = np.zeros((6, 6))
     w[:3, :3] = np.asarray(vehicle.noise)
     velocities = np.asarray(velocities, float)
     durations = np.asarray(durations, float)
     times = np.asarray(times, float)
-    mean, cov = np.zeros(6), np.zeros((6, 6))
+    mean, cov, delta = np.zeros(6), np.zeros((6, 6)), np.zeros(6)
     out_m, out_c = np.full((len(times), 6), np.nan), np.full((len(times), 6, 6), np.nan)
     start = 0.0
     for j, (vel, dur) in enumerate(zip(velocities, durations)):
-        def jac(e, vel=vel, h=1e-6):
-            cols = [(local_drift_np(vehicle, vel, e + h * np.eye(6)[i])
-                     - local_drift_np(vehicle, vel, e - h * np.eye(6)[i])) / (2 * h)
+        def drift(e, vel=vel):
+            return local_drift_np(vehicle, vel, e)
+
+        def jac(e, h=1e-6, drift=drift):
+            cols = [(drift(e + h * np.eye(6)[i]) - drift(e - h * np.eye(6)[i])) / (2 * h)
                     for i in range(6)]
             return np.stack(cols, 1)
 
-        def rhs(t, y, vel=vel, jac=jac):
-            e, s = y[:6], y[6:].reshape(6, 6)
+        def rhs(t, y, drift=drift, jac=jac):
+            e, s, dl = y[:6], y[6:42].reshape(6, 6), y[42:]
+            lam, vec = np.linalg.eigh(0.5 * (s + s.T))
+            lam = np.maximum(lam, 0.0)
             if sigma:
-                lam, vec = np.linalg.eigh(0.5 * (s + s.T))
-                root = (vec * np.sqrt(6 * np.maximum(lam, 0.0))).T
+                root = (vec * np.sqrt(6 * lam)).T
                 a = np.mean([jac(p) for p in np.concatenate([e + root, e - root])], 0)
             else:
                 a = jac(e)
-            return np.concatenate([local_drift_np(vehicle, vel, e),
-                                   (a @ s + s @ a.T + w).ravel()])
+            f0 = drift(e)
+            # Central differences at √3 σ along the columns of a Cholesky factor (the
+            # library's rule); where Σ is not yet positive definite (t ≈ 0) its
+            # eigen-root instead, with the same limit there (c ≈ 0).
+            try:
+                cols = np.linalg.cholesky(0.5 * (s + s.T)).T
+            except np.linalg.LinAlgError:
+                cols = (vec * np.sqrt(lam)).T
+            k = np.sqrt(3.0)
+            curv = sum(drift(e + k * c_) - 2 * f0 + drift(e - k * c_) for c_ in cols) / (2 * k**2)
+            return np.concatenate([f0, (a @ s + s @ a.T + w).ravel(), a @ dl + curv])
 
         end = start + dur
         sel = ((times >= start) if j == 0 else (times > start)) & (times <= end)
         if dur > 0:
-            sol = scipy.integrate.solve_ivp(rhs, (0.0, dur), np.concatenate([mean, cov.ravel()]),
-                                            method="DOP853", rtol=rtol, atol=atol,
-                                            t_eval=np.unique(np.concatenate(
-                                                [times[sel] - start, [dur]])))
+            sol = scipy.integrate.solve_ivp(
+                rhs, (0.0, dur), np.concatenate([mean, cov.ravel(), delta]),
+                method="DOP853", rtol=rtol, atol=atol,
+                t_eval=np.unique(np.concatenate([times[sel] - start, [dur]])))
             assert sol.success, sol.message
             for i in np.nonzero(sel)[0]:
                 col = np.argmin(np.abs(sol.t - (times[i] - start)))
-                out_m[i], out_c[i] = sol.y[:6, col], sol.y[6:, col].reshape(6, 6)
-            mean, cov = sol.y[:6, -1].copy(), sol.y[6:, -1].reshape(6, 6).copy()
+                out_m[i] = sol.y[:6, col] + sol.y[42:, col]
+                out_c[i] = sol.y[6:42, col].reshape(6, 6)
+            mean, cov = sol.y[:6, -1].copy(), sol.y[6:42, -1].reshape(6, 6).copy()
+            delta = sol.y[42:, -1].copy()
         if j + 1 < len(durations):
             mean = mean - _jump(vel, velocities[j + 1])
         start = end

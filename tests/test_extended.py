@@ -2,6 +2,8 @@
 independent numpy/solve_ivp integration of its ODEs, the paper's closed form where they
 must agree, and the nonlinear Monte Carlo where they must not."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -64,15 +66,27 @@ def test_matches_the_moment_odes_integrated_independently(tank, paper):
 
 def test_equals_the_closed_form_where_the_mean_stays_on_the_reference(tank):
     """A straight plan at one speed, without model error, keeps m ≡ 0, where both
-    linearisations are the same; the extended steps then reproduce the exact closed form,
-    across maneuver ends and zero-duration padding."""
+    linearisations are the same; the extended steps then reproduce the exact closed form
+    for the covariance, across maneuver ends and zero-duration padding. The mean differs
+    from it by the curvature correction δ alone (cos ψ_e < 1 shortens the progress by
+    about ½ u_r Σ_ψψ per second), as solve_ivp has it; without noise δ = 0 and the
+    means are equal."""
     plan = uj.Plan([[0.3, 0.0, 0.0], [0.3, 0.0, 0.0], [0.3, 0.0, 0.0]], [4.0, 3.3, 0.0])
     times = np.array([0.0, 1.234, 4.0, 4.0001, 7.3])
     exact = uj.propagate(tank, plan, times)
     ext = uj.propagate(tank, plan, times, linearization="mean", num_steps=17)
-    np.testing.assert_allclose(ext.mean, exact.mean, atol=1e-12)
     np.testing.assert_allclose(ext.cov, exact.cov, atol=1e-12)
     np.testing.assert_allclose(ext.reference, exact.reference, atol=1e-12)
+    ref_m, _ = ekf_ode_moments(tank, plan.velocities, plan.durations, times)
+    shift = np.asarray(ext.mean - exact.mean)
+    assert np.abs(shift).max() > 1e-4  # the correction is there, and it is δ (to order 2)
+    err = np.abs(np.asarray(ext.mean) - ref_m).max()
+    finer = uj.propagate(tank, plan, times, linearization="mean", num_steps=65)
+    assert err < 5e-5 and np.abs(np.asarray(finer.mean) - ref_m).max() < err / 10, err
+    quiet = dataclasses.replace(tank, noise=jnp.zeros((3, 3)))
+    np.testing.assert_allclose(uj.propagate(quiet, plan, times, linearization="mean",
+                                            num_steps=17).mean,
+                               uj.propagate(quiet, plan, times).mean, atol=1e-12)
 
 
 @pytest.mark.slow

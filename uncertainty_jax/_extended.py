@@ -3,15 +3,26 @@
 The paper linearises the error dynamics about the reference, ``e₀ = 0``. In a turn the
 mean error is not small (the towing tank's mean heading error reaches 0.23 rad in plan
 (48)), and that linearisation then misplaces the mean path and the covariance. Here
-instead, per maneuver, with ``F`` the exact local drift (:func:`._nonlinear.local_drift`)
-and ``A(e) = ∂F/∂e`` by forward-mode autodiff:
+instead, per maneuver, with ``F`` the exact local drift (:func:`._nonlinear.local_drift`),
+``A(e) = ∂F/∂e`` by forward-mode autodiff:
 
     ṁ = F(m),        Σ̇ = A(m) Σ + Σ A(m)ᵀ + W,            cf. (32), (40)
+    δ̇ = A(m) δ + ½ tr(∂²F(m) Σ),       E[e₀] ≈ m + δ
 
-the mean follows the noise-free nonlinear closed loop and the covariance is propagated
-with the Jacobian along it. The transition rule (44)-(45) between maneuvers is exact for
-the nonlinear loop too. At ``m ≡ 0`` (a straight plan without model error) this is the
-paper's propagation exactly.
+``m`` follows the noise-free nonlinear closed loop, the covariance is propagated with the
+Jacobian along it, and ``δ`` is the shift of the mean that the spread itself causes
+through the drift's curvature (``E[F(e)] ≈ F(m) + ½ tr(∂²F Σ)``). These are the first two
+orders of the small-noise expansion about the noise-free path (the linear-noise
+approximation with its mean correction; N. G. van Kampen, *Stochastic Processes in
+Physics and Chemistry*, ch. X; R. Grima, J. Chem. Phys. 133, 035101, 2010). Taking the
+Jacobian at ``m + δ`` instead (the second-order filter's mean fed back) measured
+worse against the nonlinear Monte Carlo: the cross-track std 1.16 % off on plan (48),
+against 0.86 % with the Jacobian along ``m`` (``benchmarks/README.md``).
+
+The transition rule (44)-(45) between maneuvers is exact for the nonlinear loop too
+(``δ`` and ``Σ`` do not jump). At ``m ≡ 0`` (a straight plan without model error, where
+``∂²F`` acts only through the heading, whose variance then leaves ``δ`` at rounding
+level on the tank) this is the paper's propagation exactly.
 
 **Discretisation**, on a grid of steps of length ``h``, each step within one maneuver
 (of constant ``A₀``, ``d``), exact for the linear part and stiffly stable:
@@ -23,9 +34,13 @@ paper's propagation exactly.
   ``Σ ← ΦΣΦᵀ + Q`` (the operators of ``_transition``) and ``Σ ← BΣBᵀ`` with
   ``B = e^{hΔA(m_mid)}`` (a third-order series; ``‖hΔA‖`` is small), in alternating
   order from step to step, so that every pair of steps is a symmetric composition; the
-  partial step to a requested time (:func:`moments_at`) is a Strang step.
+  partial step to a requested time (:func:`moments_at`) is a Strang step;
+- the correction ``δ``, split the same way (``δ ← BΦδ + BGc`` or ``ΦBδ + Gc``), with
+  ``c = ½ tr(∂²F Σ)`` by central differences (:func:`curvature_drift`) once per pair of
+  steps, at the point between them (the midpoint rule over the pair); in the partial
+  step at the step's midpoint, with the mean of its two covariances.
 
-Both are second order in ``h``: on plan (48) with 0.1 s steps the cross-track std is
+All are second order in ``h``: on plan (48) with 0.1 s steps the cross-track std is
 within 3·10⁻⁴ (relative) of ``solve_ivp`` on the ODEs above, 4·10⁻⁵ at 0.05 s (tests).
 """
 
@@ -141,16 +156,16 @@ def grid_schedule(a0, w, velocities, durations, num_times, squarings):
 
 
 def mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h, cov=None):
-    """One step of the mean, and the correction of the step's linearised flow; see the
-    module docstring.
+    """One step of the noise-free path, and the linearisation along it; see the module
+    docstring.
 
-    Returns ``(m⁺, Bᵀ)``: the new mean (before any jump), and the transpose of
-    ``B = e^{hΔA}`` with ``ΔA = A − A₀``, the factor that the linearised error's flow
-    adds to the reference-linear one. ``A`` is the Jacobian at the step's midpoint mean ``m_mid``;
-    given the covariance ``cov`` (``linearization="sigma"``), it is the statistical
-    linearisation ``E[∂F/∂e]`` over ``N(m_mid, Σ)`` (which by Stein's lemma makes
-    ``E[F(e)(e − m)ᵀ] = E[∂F/∂e] Σ`` in the covariance equation), by the unscented
-    points of :func:`sigma_points`.
+    Returns ``(m⁺, Bᵀ, m_mid)``: the new point of the path (before any jump); the
+    transpose of ``B = e^{hΔA}`` with ``ΔA = A − A₀``, the factor that the linearised
+    error's flow adds to the reference-linear one; and the step's midpoint.
+    ``A`` is the Jacobian at ``m_mid``; given the covariance ``cov``
+    (``linearization="sigma"``), it is the statistical linearisation ``E[∂F/∂e]`` over
+    ``N(m_mid, Σ)`` (which by Stein's lemma makes ``E[F(e)(e − m)ᵀ] = E[∂F/∂e] Σ`` in
+    the covariance equation), by the unscented points of :func:`sigma_points`.
     """
     a, dj, nu, trim = a0[j], d[j], velocities[j], trims.at(j)
     lin = mv(sched.phi[f], m)
@@ -164,16 +179,65 @@ def mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h, cov=None):
     new = lin + mv(gg, dj + 0.5 * (n0 + n(pred)))
     mid = 0.5 * (m + new)
     if cov is None:
-        jac_t = local_jacobian_t(vehicle, trim, nu, mid)
+        jac = local_jacobian_t(vehicle, trim, nu, mid)
     else:
-        jac_t = jnp.mean(jax.vmap(lambda e: local_jacobian_t(vehicle, trim, nu, e))(
+        jac = jnp.mean(jax.vmap(lambda e: local_jacobian_t(vehicle, trim, nu, e))(
             sigma_points(mid, cov)), axis=0)
     # Bᵀ, from the transposed Jacobian as forward mode makes it (rows ∂F/∂e_i): the
     # series in Aᵀ is the transposed series, and the products that use B read it in
     # this layout without a transpose (which XLA otherwise repeated inside each).
-    x = h * (jac_t - mt(a))
+    x = h * (jac - mt(a))
     x2 = mm(x, x)
-    return new, jnp.eye(6, dtype=m.dtype) + x + 0.5 * x2 + mm(x2, x) / 6.0
+    return new, jnp.eye(6, dtype=m.dtype) + x + 0.5 * x2 + mm(x2, x) / 6.0, mid
+
+
+#: Step of the central differences of :func:`curvature_drift`, in standard deviations:
+#: √3 makes them exact for the fourth-order term of a Gaussian along each axis
+#: (M. Nørgaard, N. K. Poulsen, O. Ravn, Automatica 36, 2000, the divided-difference
+#: filter).
+CURVATURE_STEP = 3.0 ** 0.5
+
+
+def curvature_drift(vehicle, trims, velocities, j, mid, cov_a, cov_b):
+    """``c ≈ ½ tr(∂²F(m) Σ)`` (6,): central second differences of the drift along the
+    columns ``lᵢ`` of a Cholesky factor of ``Σ``, the mean of the step's two covariances,
+
+        c = Σᵢ (F(m + k lᵢ) + F(m − k lᵢ) − 2F(m)) / (2k²),     k = √3,
+
+    equal to the Hessian's trace for a smooth drift to fourth order, and well defined
+    for drifts whose curvature jumps (quadratic drag ``|v|v`` at ``v = 0``, where the
+    Hessian's sign would follow the rounding of ``v``)."""
+    trim, nu = trims.at(j), velocities[j]
+    lower = cholesky_psd(0.5 * (cov_a + cov_b))
+    steps = CURVATURE_STEP * mt(lower)  # rows: k lᵢ
+    pts = jnp.concatenate([mid + steps, mid - steps])
+    f = jax.vmap(lambda e: local_drift(vehicle, trim, nu, e))(pts)
+    f0 = local_drift(vehicle, trim, nu, mid)
+    return (jnp.sum(f, axis=0) - 2 * mid.shape[-1] * f0) / (2 * CURVATURE_STEP**2)
+
+
+def cholesky_psd(s):
+    """Lower Cholesky factor of a symmetric PSD (6, 6) matrix, written out (a batched
+    LAPACK call per matrix is slow on XLA's CPU backend); pivots at or below rounding
+    give a zero column, with zero derivative."""
+    n = s.shape[-1]
+    eps = jnp.finfo(s.dtype).eps
+    scale = jnp.max(jnp.abs(jnp.diagonal(s)))
+    cols = []
+    for j in range(n):
+        d = s[j, j] - sum(cols[k][j] ** 2 for k in range(j)) if j else s[j, j]
+        ok = d > 64 * eps * scale
+        root = jnp.sqrt(jnp.where(ok, d, 1.0))
+        rest = s[:, j] - sum(cols[k] * cols[k][j] for k in range(j)) if j else s[:, j]
+        col = jnp.where(ok, rest / root, 0.0)
+        col = jnp.where(jnp.arange(n) > j, col, 0.0).at[j].set(jnp.where(ok, root, 0.0))
+        cols.append(col)
+    return jnp.stack(cols, axis=-1)
+
+
+def b_times(b_t, v):
+    """``B v`` given ``Bᵀ``."""
+    return jnp.sum(b_t * v[:, None], axis=0)
 
 
 def sigma_points(mean, cov):
@@ -208,23 +272,32 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
 
     def one(m, cov, x, b_first):
         j, f, h, jump = x
-        new, b_t = mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h,
-                             cov if statistical else None)
+        new, b_t, _ = mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h,
+                                cov if statistical else None)
         phi, q = sched.phi[f], sched.q[f]
         # Only the triangles are stored (pack_sym), so the products are not symmetrised.
         if b_first:
             cov = sandwich(phi, transposed_sandwich(b_t, cov)) + q
         else:
             cov = transposed_sandwich(b_t, sandwich(phi, cov) + q)
-        return new - jnp.where(jump, sched.jumps[j], 0.0), cov
+        return new - jnp.where(jump, sched.jumps[j], 0.0), cov, b_t
 
     def pair(carry, x):
         # Two steps, the correction B after the linear flow, then before it: a
         # symmetric composition, second order like Strang's, at 2/3 of its products.
-        m, cov = carry
-        m1, cov1 = one(m, cov, jax.tree.map(lambda v: v[0], x), False)
-        m2, cov2 = one(m1, cov1, jax.tree.map(lambda v: v[1], x), True)
-        return (m2, cov2), (jnp.stack([m1, m2]), jnp.stack([pack_sym(cov1), pack_sym(cov2)]))
+        m, cov, dl = carry
+        x1, x2 = jax.tree.map(lambda v: v[0], x), jax.tree.map(lambda v: v[1], x)
+        m1, cov1, b1 = one(m, cov, x1, False)
+        m2, cov2, b2 = one(m1, cov1, x2, True)
+        # δ̇ = A(m)δ + c, split as the covariance is, with c at the pair's midpoint (the
+        # midpoint rule over the two steps: second order, at one evaluation per pair).
+        c = curvature_drift(vehicle, trims, velocities, x2[0], m1, cov1, cov1)
+        f1, f2 = x1[1], x2[1]
+        dl1 = b_times(b1, mv(sched.phi[f1], dl) + mv(sched.g[f1], c))
+        dl2 = mv(sched.phi[f2], b_times(b2, dl1)) + mv(sched.g[f2], c)
+        return (m2, cov2, dl2), (jnp.stack([m1, m2]),
+                                 jnp.stack([pack_sym(cov1), pack_sym(cov2)]),
+                                 jnp.stack([dl1, dl2]))
 
     xs = (sched.idx, sched.op_index, sched.h, sched.jump)
     events = sched.h.shape[0]
@@ -232,10 +305,11 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
         xs = (jnp.append(xs[0], xs[0][-1]), jnp.append(xs[1], sched.idle),
               jnp.append(xs[2], 0.0), jnp.append(xs[3], False))
     xs = jax.tree.map(lambda v: v.reshape((-1, 2) + v.shape[1:]), xs)
-    _, (means, covs) = jax.lax.scan(pair, (mean0, cov0), xs)
+    _, (means, covs, deltas) = jax.lax.scan(pair, (mean0, cov0, jnp.zeros_like(mean0)), xs)
     means = means.reshape((-1, 6))[:events]
     covs = covs.reshape((-1, covs.shape[-1]))[:events]
-    return sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs
+    deltas = deltas.reshape((-1, 6))[:events]
+    return sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, deltas
 
 
 def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarings,
@@ -252,9 +326,9 @@ def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarin
     ``idx`` is the maneuver of each time (left limits on boundaries, as in
     :func:`propagate`).
     """
-    sched, _, checks, late, mean0, cov0, means, covs = _run(
+    sched, _, checks, late, mean0, cov0, means, covs, deltas = _run(
         vehicle, velocities, durations, num_times, mean0, cov0, squarings, statistical)
-    mean = jnp.concatenate([mean0[None], means[sched.place]])
+    mean = jnp.concatenate([mean0[None], (means + deltas)[sched.place]])
     cov = jnp.concatenate([cov0[None], unpack_sym(covs[sched.place], 6)])
     reference = reference_at(velocities, durations, sched.out_idx, sched.grid)
     return mean, cov, reference, sched.out_idx, result_code(*checks, *late,
@@ -272,7 +346,7 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
 
     **Returns:** ``(mean (K, 6), cov (K, 6, 6), reference (K, 3), result ())``.
     """
-    sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs = _run(
+    sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, deltas = _run(
         vehicle, velocities, durations, num_steps, mean0, cov0, squarings, statistical)
     num = durations.shape[0]
     ends = jnp.cumsum(durations)
@@ -292,18 +366,25 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
     base_t = jnp.where(from_grid, sched.grid[k], starts[idx])
     m = jnp.where(at_origin[:, None], mean0, means[event])
     cov = jnp.where(at_origin[:, None, None], cov0, unpack_sym(covs[event], 6))
+    dl = jnp.where(at_origin[:, None], 0.0, deltas[event])
     h = times - base_t  # >= 0 by the choice of base; unclipped, for exact derivatives
     phi_h, g_h, q_h, ok_ops = transition(a0[idx], None, w, 0.5 * h, squarings,
                                          integral=True)
     tables = sched._replace(phi=mm(phi_h, phi_h), g=g_h + mm(phi_h, g_h))
     rows = jnp.arange(times.shape[0])
-    new, b_t = jax.vmap(lambda m_, j, f, h_, c_: mean_step(
+    new, b_t, mid = jax.vmap(lambda m_, j, f, h_, c_: mean_step(
         vehicle, trims, a0, d, velocities, tables, m_, j, f, h_,
         c_ if statistical else None))(m, idx, rows, h, cov)
-    cov = flow_cov(phi_h, b_t, q_h, cov)
+    cov_new = flow_cov(phi_h, b_t, q_h, cov)
+    c = jax.vmap(lambda j, mid_, ca, cb: curvature_drift(vehicle, trims, velocities, j, mid_,
+                                                         ca, cb))(idx, mid, cov, cov_new)
+    half = mv(g_h, c)  # Strang, as flow_cov: half a step, B, half a step
+    dl = mv(phi_h, jax.vmap(b_times)(b_t, mv(phi_h, dl) + half)) + half
+    new, cov = new + dl, cov_new
     # The heading check covers the whole internal grid, not only the requested times.
     finite, heading = moment_checks(new, cov)
-    heading = (heading[0] & jnp.all(jnp.abs(means[:, 5]) < MAX_HEADING_ERROR), heading[1])
+    heading = (heading[0] & jnp.all(jnp.abs((means + deltas)[:, 5]) < MAX_HEADING_ERROR),
+               heading[1])
     reference = reference_at(velocities, durations, idx, times)
     return new, cov, reference, result_code(
         *checks, (jnp.all(ok_ops), RESULTS.too_few_squarings), *late, finite, heading)

@@ -194,8 +194,10 @@ def propagate(vehicle, plan: Plan, times, initial_mean=None, initial_cov=None,
       transformation (jit/grad of a caller), which covers ``‖A₀‖₁·τ <= 2·10⁶``.
     - ``linearization``: ``"reference"`` (default), the paper's closed form above,
       linearised about ``e₀ = 0``; or ``"mean"``, linearised about the nonlinear mean
-      path (``ṁ = F(m)``, ``Σ̇ = A(m)Σ + ΣA(m)ᵀ + W``, see ``_extended``), which follows
-      the real vehicle in turns and is what :func:`pass_probability` uses by default; or
+      path (``ṁ = F(m)``, ``Σ̇ = A(m)Σ + ΣA(m)ᵀ + W``, and the mean ``m + δ`` with the
+      curvature correction ``δ̇ = A(m)δ + ½ tr(∂²F(m)Σ)``, see ``_extended``), which
+      follows the real vehicle in turns and is what :func:`pass_probability` uses by
+      default; or
       ``"sigma"``, the same with the Jacobian averaged over the unscented points of the
       current covariance (statistical linearisation, ``E[∂F/∂e]``), for plants whose
       damping is quadratic (a :class:`VehicleModel` such as :func:`otter`), where the
