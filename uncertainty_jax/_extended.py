@@ -20,9 +20,10 @@ worse against the nonlinear Monte Carlo: the cross-track std 1.16 % off on plan 
 against 0.86 % with the Jacobian along ``m`` (``benchmarks/README.md``).
 
 The transition rule (44)-(45) between maneuvers is exact for the nonlinear loop too
-(``δ`` and ``Σ`` do not jump). At ``m ≡ 0`` (a straight plan without model error, where
-``∂²F`` acts only through the heading, whose variance then leaves ``δ`` at rounding
-level on the tank) this is the paper's propagation exactly.
+(``δ`` and ``Σ`` do not jump). At ``m ≡ 0`` (a straight plan without model error) the
+covariance is the paper's exactly; the mean is not, by ``δ``: the heading's spread alone
+shortens the progress (``cos ψ_e < 1``), by about ``½ u_r Σ_ψψ`` per second before the
+feedback.
 
 **Discretisation**, on a grid of steps of length ``h``, each step within one maneuver
 (of constant ``A₀``, ``d``), exact for the linear part and stiffly stable:
