@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 
 from ._dynamics import error_dynamics, trim_checks
-from ._linalg import (congruence, mm, mt, mv, pack_sym, sandwich, sym,
+from ._linalg import (congruence, mm, mt, mtv, mv, pack_sym, sandwich, sym,
                       transposed_sandwich, unpack_sym)
 from ._moments import RESULTS, result_code
 from ._nonlinear import local_drift, local_jacobian_t
@@ -236,11 +236,6 @@ def cholesky_psd(s):
     return jnp.stack(cols, axis=-1)
 
 
-def b_times(b_t, v):
-    """``B v`` given ``Bᵀ``."""
-    return jnp.sum(b_t * v[:, None], axis=0)
-
-
 def sigma_points(mean, cov):
     """The 2n unscented points ``mean ± √(n λ_i) v_i`` of ``N(mean, cov)`` (n = 6), on
     the principal axes ``(λ_i, v_i)`` of ``cov``. (Any square root gives a rule exact
@@ -294,8 +289,8 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
         # midpoint rule over the two steps: second order, at one evaluation per pair).
         c = curvature_drift(vehicle, trims, velocities, x2[0], m1, cov1, cov1)
         f1, f2 = x1[1], x2[1]
-        dl1 = b_times(b1, mv(sched.phi[f1], dl) + mv(sched.g[f1], c))
-        dl2 = mv(sched.phi[f2], b_times(b2, dl1)) + mv(sched.g[f2], c)
+        dl1 = mtv(b1, mv(sched.phi[f1], dl) + mv(sched.g[f1], c))
+        dl2 = mv(sched.phi[f2], mtv(b2, dl1)) + mv(sched.g[f2], c)
         return (m2, cov2, dl2), (jnp.stack([m1, m2]),
                                  jnp.stack([pack_sym(cov1), pack_sym(cov2)]),
                                  jnp.stack([dl1, dl2]))
@@ -380,7 +375,7 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
     c = jax.vmap(lambda j, mid_, ca, cb: curvature_drift(vehicle, trims, velocities, j, mid_,
                                                          ca, cb))(idx, mid, cov, cov_new)
     half = mv(g_h, c)  # Strang, as flow_cov: half a step, B, half a step
-    dl = mv(phi_h, jax.vmap(b_times)(b_t, mv(phi_h, dl) + half)) + half
+    dl = mv(phi_h, mtv(b_t, mv(phi_h, dl) + half)) + half
     new, cov = new + dl, cov_new
     # The heading check covers the whole internal grid, not only the requested times.
     finite, heading = moment_checks(new, cov)

@@ -22,6 +22,12 @@ def mv(x, v):
     return jnp.sum(x * v[..., None, :], axis=-1)
 
 
+def mtv(x, v):
+    """``xᵀ v`` over leading batch axes, without forming ``xᵀ``: ``B v`` given ``Bᵀ``
+    (the vector counterpart of :func:`transposed_sandwich`)."""
+    return jnp.sum(x * v[..., :, None], axis=-2)
+
+
 def mt(x):
     """Transpose of the last two axes."""
     return jnp.swapaxes(x, -1, -2)
