@@ -120,6 +120,19 @@ def test_fidelity_benchmark_quick(tmp_path):
 
 
 @pytest.mark.slow
+def test_fidelity_tails_benchmark_quick(tmp_path):
+    data = _run_quick(tmp_path, "fidelity_tails")
+    (row,) = data["scenarios"].values()
+    for edge in row["edges"]:
+        # The library's Gaussian intensities against the independent numpy quadrature.
+        assert edge["gauss"] == pytest.approx(edge["gauss_numpy"], rel=2e-3, abs=1e-6)
+    total = row["total"]
+    # Rice's integrand from the paths follows their counted crossings (same paths).
+    assert abs(total["kernel"] - total["mc"]) <= 0.3 * total["mc"] + 1e-3
+    assert 0.0 < total["mc"] < 0.1 and 0.9 < row["mc_pass"] < 1.0
+
+
+@pytest.mark.slow
 def test_vehicle_models_benchmark_quick(tmp_path):
     data = _run_quick(tmp_path, "vehicle_models")
     rows = data["fidelity"]["default noise"]["linearizations"]

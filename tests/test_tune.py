@@ -93,6 +93,31 @@ def test_many_starts_in_one_call_and_an_infeasible_goal(tank, paper):
     assert np.all(np.asarray(far.velocities)[:, 0] <= 0.5 + 1e-12)
 
 
+@pytest.mark.slow
+def test_many_starts_in_float32(tank, paper):
+    """The lockstep batch in float32: every row finite, the best feasible when re-checked
+    in float64 with the public functions, and its time that of the float64 optimum."""
+    import jax
+    import jax.numpy as jnp
+    f32 = lambda x: jax.tree.map(lambda y: jnp.asarray(y, jnp.float32), x)  # noqa: E731
+    vel, dur = np.asarray(paper.velocities), np.asarray(paper.durations)
+    starts = uj.Plan(np.stack([vel, vel * np.array([1.1, 1.0, 0.9])]), np.stack([dur, dur * 0.8]))
+    tuned, info = uj.tune_plans(f32(tank), f32(starts), [WALL], GOAL, 0.2, 0.95)
+    assert tuned.velocities.dtype == jnp.float32 and tuned.durations.dtype == jnp.float32
+    assert np.all(np.isfinite(np.asarray(tuned.velocities)))
+    assert np.all(np.isfinite(np.asarray(info["objective"])))
+    best = info["best"]
+    assert info["feasible"][best]
+    plan = uj.Plan(np.asarray(tuned.velocities[best], np.float64),
+                   np.asarray(tuned.durations[best], np.float64))
+    assert float(uj.pass_probability(tank, plan, [WALL])) >= 0.95 - 2e-3
+    assert np.linalg.norm(_end(tank, plan)[:2] - GOAL) <= 0.2 * (1 + 2e-3)
+    one, one_info = uj.tune_plan(tank, uj.Plan(starts.velocities[best], starts.durations[best]),
+                                 [WALL], GOAL, 0.2, 0.95)
+    assert one_info["converged"]
+    assert info["objective"][best] == pytest.approx(one_info["objective"], rel=5e-3)
+
+
 def test_bad_input(tank, paper):
     with pytest.raises(ValueError, match="min_pass"):
         uj.tune_plan(tank, paper, [WALL], [1.0, 4.0], 0.2, 1.0)

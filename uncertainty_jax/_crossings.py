@@ -288,8 +288,6 @@ def edge_rates(m, p, a, u, n, length, kappa):
         m, p, a, u, n, length, kappa)
 
 
-
-
 def wall_region(m, p, a, u, n, length):
     """The region that stands for a wall in the per-time estimators and the worst-instant
     cap: the square behind it (side = its length) as seen from the side
