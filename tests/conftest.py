@@ -6,10 +6,13 @@ import pathlib
 # disk, shared by the xdist workers, the subprocesses and the notebook kernels (which read
 # the environment variables), and by later runs. Every program is cached, however quick
 # to compile. A cache the caller chose is left alone; the benchmarks turn it off, so that
-# their first-call times include compilation.
+# their first-call times include compilation. A size bound turns on JAX's file lock around
+# every read and write of the cache (unbounded, JAX takes no lock, and a process reading
+# an entry that another is writing can load a torn executable and crash).
 _CACHE = pathlib.Path(__file__).resolve().parent.parent / ".jax_cache"
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 << 30))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -18,6 +21,8 @@ import pytest  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+jax.config.update("jax_compilation_cache_max_size",
+                  int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"]))
 
 # The library follows its inputs' dtype and never touches the config; the tests run in
 # float64 (float32 is tested explicitly, at a looser tolerance).
