@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 
 from ._dynamics import error_dynamics, trim_checks
-from ._linalg import (congruence, mm, mt, mtv, mv, pack_sym, sandwich, sym,
+from ._linalg import (congruence, mm, mt, mtv, mv, pack_sym, sym,
                       transposed_sandwich, unpack_sym)
 from ._moments import RESULTS, result_code
 from ._nonlinear import local_drift, local_jacobian_t
@@ -266,25 +266,29 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
     mean0 = jnp.where(ok, mean0, jnp.nan)
     cov0 = jnp.where(ok, cov0, jnp.nan)
 
-    def one(m, cov, x, b_first):
-        j, f, h, jump = x
+    def one(carry, x):
+        m, cov = carry
+        j, f, h, jump, b_first = x
         new, b_t, _ = mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h,
                                 cov if statistical else None)
-        phi, q = sched.phi[f], sched.q[f]
-        # Only the triangles are stored (pack_sym), so the products are not symmetrised.
-        if b_first:
-            cov = sandwich(phi, transposed_sandwich(b_t, cov)) + q
-        else:
-            cov = transposed_sandwich(b_t, sandwich(phi, cov) + q)
-        return new - jnp.where(jump, sched.jumps[j], 0.0), cov, b_t
+        # B after the linear flow, ``B(ΦΣΦᵀ + Q)Bᵀ``, or before it, ``Φ(BΣBᵀ)Φᵀ + Q``:
+        # one expression with the factors chosen by ``b_first``, so that the step is
+        # traced (and compiled) once for both. Only the triangles are stored
+        # (pack_sym), so the products are not symmetrised.
+        phi_t, q = mt(sched.phi[f]), sched.q[f]
+        first, second = jnp.where(b_first, b_t, phi_t), jnp.where(b_first, phi_t, b_t)
+        cov = (transposed_sandwich(second, transposed_sandwich(first, cov)
+                                   + jnp.where(b_first, 0.0, q)) + jnp.where(b_first, q, 0.0))
+        new = new - jnp.where(jump, sched.jumps[j], 0.0)
+        return (new, cov), (new, cov, b_t)
 
     def pair(carry, x):
         # Two steps, the correction B after the linear flow, then before it: a
         # symmetric composition, second order like Strang's, at 2/3 of its products.
         m, cov, dl = carry
         x1, x2 = jax.tree.map(lambda v: v[0], x), jax.tree.map(lambda v: v[1], x)
-        m1, cov1, b1 = one(m, cov, x1, False)
-        m2, cov2, b2 = one(m1, cov1, x2, True)
+        _, (ms, covs, bs) = jax.lax.scan(one, (m, cov), x + (jnp.array([False, True]),))
+        (m1, m2), (cov1, cov2), (b1, b2) = ms, covs, bs
         # δ̇ = A(m)δ + c, split as the covariance is, with c at the pair's midpoint (the
         # midpoint rule over the two steps: second order, at one evaluation per pair).
         c = curvature_drift(vehicle, trims, velocities, x2[0], m1, cov1, cov1)
