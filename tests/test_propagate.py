@@ -266,15 +266,13 @@ def test_batched_vehicles_broadcast_against_plans(tank, paper):
 
 def test_small_products_against_numpy():
     """The unsymmetrised products of the extended step against numpy's matmul."""
-    from uncertainty_jax._linalg import mtv, sandwich, transposed_sandwich
+    from uncertainty_jax._linalg import mtv, transposed_sandwich
     rng = np.random.default_rng(4)
     b, s = rng.normal(size=(5, 6, 6)), rng.normal(size=(5, 6, 6))
     v = rng.normal(size=(5, 6))
     np.testing.assert_allclose(mtv(jnp.asarray(np.swapaxes(b, -1, -2)), jnp.asarray(v)),
                                np.einsum("kij,kj->ki", b, v), rtol=1e-12, atol=1e-12)
     ref = b @ s @ np.swapaxes(b, -1, -2)
-    np.testing.assert_allclose(sandwich(jnp.asarray(b), jnp.asarray(s)), ref, rtol=1e-12,
-                               atol=1e-12)
     np.testing.assert_allclose(transposed_sandwich(jnp.asarray(np.swapaxes(b, -1, -2)),
                                                    jnp.asarray(s)), ref, rtol=1e-12,
                                atol=1e-12)

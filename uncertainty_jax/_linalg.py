@@ -59,17 +59,12 @@ def congruence(phi, sigma):
     return sym(mm(mm(phi, sigma), mt(phi)))
 
 
-def sandwich(phi, sigma):
-    """``phi @ sigma @ phiᵀ`` without re-symmetrising: for loops that keep only a
-    triangle of each result (``pack_sym``), where the rounding asymmetry of the carry
-    stays at rounding level under a contracting flow. The symmetrisation cost a tenth
-    of the extended propagation's step."""
-    return mm(mm(phi, sigma), mt(phi))
-
-
 def transposed_sandwich(b_t, sigma):
-    """``B Σ Bᵀ`` given ``Bᵀ`` (not symmetrised, as :func:`sandwich`), without forming
-    ``B``: the first product contracts the leading axes of ``Bᵀ`` and ``Σ``."""
+    """``B Σ Bᵀ`` given ``Bᵀ``, without forming ``B``: the first product contracts the
+    leading axes of ``Bᵀ`` and ``Σ``. Not re-symmetrised: for loops that keep only a
+    triangle of each result (``pack_sym``), where the rounding asymmetry of the carry
+    stays at rounding level under a contracting flow (the symmetrisation cost a tenth of
+    the extended propagation's step)."""
     left = jnp.sum(b_t[..., :, :, None] * sigma[..., :, None, :], axis=-3)  # B Σ
     return mm(left, b_t)
 
