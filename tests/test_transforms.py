@@ -76,6 +76,33 @@ def test_second_batch_does_not_recompile(tank):
     assert _propagate_batched._cache_size() == before
 
 
+def test_library_jit_passes_its_options_only_where_jax_takes_them(monkeypatch):
+    # An option that no XLA knows: the call that would compile with it must fail, which
+    # shows which calls carry the options (eager) and which go to the plain jit (under a
+    # user's jit, grad or vmap: JAX refuses options for enclosed programs).
+    from uncertainty_jax import _jit
+    assert _jit.compiler_options_for("0.9.2") == {"xla_cpu_use_fusion_emitters": False}
+    assert _jit.compiler_options_for("0.12.1") == {}
+    monkeypatch.setattr(_jit, "COMPILER_OPTIONS", {"xla_no_such_option_for_this_test": 1})
+    f = _jit.jit(lambda x, *, k: jnp.sin(x) * k, static_argnames="k")
+    x = jnp.linspace(0.0, 1.0, 5)
+    expected = np.sin(np.linspace(0.0, 1.0, 5)) * 2.0
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda y: f(y, k=2.0))(x)), expected,
+                               rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(jax.vmap(lambda y: f(y, k=2.0))(x)), expected,
+                               rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(jax.grad(lambda y: f(y, k=2.0).sum())(x)),
+                               2.0 * np.cos(np.linspace(0.0, 1.0, 5)), rtol=1e-6)
+    with pytest.raises(Exception, match="xla_no_such_option_for_this_test"):
+        f(x, k=2.0)
+    # The library's own programs run eagerly with the installed jaxlib's options.
+    import jaxlib
+    monkeypatch.setattr(_jit, "COMPILER_OPTIONS", _jit.compiler_options_for(jaxlib.__version__))
+    g = _jit.jit(lambda x: jnp.cos(x))
+    np.testing.assert_allclose(np.asarray(g(x)), np.cos(np.linspace(0.0, 1.0, 5)), rtol=1e-6)
+    assert g._cache_size() >= 1
+
+
 def test_invalid_values_under_jit_are_flagged(tank, paper):
     f = jax.jit(lambda v, d, t: uj.propagate(tank, uj.Plan(v, d), t))
     ok = f(paper.velocities, paper.durations, jnp.array([1.0, 30.0]))

@@ -40,6 +40,25 @@ def flat_inputs(vehicle, velocities, durations, mean0, cov0, batch, dtype):
             flat(cov0, (6, 6), batch, dtype))
 
 
+def vmap_rows(fn, in_axes=0):
+    """``jax.vmap(fn, in_axes)`` over leading axes, except that a batch of one row calls
+    ``fn`` on that row directly and adds the axis back: the same values, traced without
+    the batching interpreter (which halved the tracing of the tuner's first call, 19.3
+    to 9.9 s, and cut that of a first P_pass from 3.9 to 1.6 s, measured). ``in_axes``:
+    0 or None per argument, as in ``jax.vmap``."""
+    def call(*args):
+        axes = in_axes if isinstance(in_axes, (tuple, list)) else (in_axes,) * len(args)
+        sizes = {x.shape[0] for a, ax in zip(args, axes) if ax == 0
+                 for x in jax.tree.leaves(a)}
+        if sizes != {1}:
+            return jax.vmap(fn, in_axes=tuple(axes))(*args)
+        rows = [jax.tree.map(lambda x: x[0], a) if ax == 0 else a
+                for a, ax in zip(args, axes)]
+        return jax.tree.map(lambda x: x[None], fn(*rows))
+
+    return call
+
+
 def host_squarings(vehicle, velocities, durations, times, feedback=None):
     """Doublings needed for the whole-maneuver and the between-times operators, from a
     bound on ``‖A₀‖₁`` and the longest maneuver and gap between times. ``feedback``: the

@@ -30,6 +30,7 @@ from ._plan import Plan, arc, compose
 from ._propagate import propagate
 from ._transition import transition
 from ._model import check_vehicle
+from ._jit import jit
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -153,7 +154,7 @@ class ManeuverLibrary:
         return pass_probability(self.vehicle, self.plan(sequences), obstacles, **kwargs)
 
 
-@functools.partial(jax.jit, static_argnames="squarings")
+@functools.partial(jit, static_argnames="squarings")
 def _trim_operators(vehicle, velocities, durations, squarings):
     trims = vehicle.trim(velocities)
     a0, d, w = error_dynamics(vehicle, velocities, trims)
@@ -163,7 +164,7 @@ def _trim_operators(vehicle, velocities, durations, squarings):
             "stable": hurwitz(a0) if vehicle.checks_trims else jnp.ones_like(trims.ok)}
 
 
-@jax.jit
+@jit
 def _compose_final(ops, velocities, seq):
     batch = seq.shape[:-1]
     flat = seq.reshape(-1, seq.shape[-1])

@@ -8,6 +8,7 @@ import numpy as np
 
 from . import _checks
 from ._linalg import solve_lyapunov
+from ._jit import jit
 
 # The matrix-sign iteration with determinant scaling converges quadratically once it
 # is in its basin. On the towing-tank Hamiltonians, with b̂ perturbed by up to ±66 %
@@ -156,7 +157,7 @@ def design_gains(damping, input_matrix, Q, R, design_velocity):
     return k
 
 
-@jax.jit
+@jit
 def _design(damping, input_matrix, Q, R, design_velocity):
     """The design of :func:`design_gains` as one compiled program: ``(K, A, B)``.
 

@@ -39,6 +39,7 @@ from ._dynamics import Trim, dtype_of, error_dynamics, hurwitz
 from ._linalg import mv
 from ._lqr import local_open_loop, solve_care
 from ._vehicle import Vehicle
+from ._jit import jit
 
 #: Gauss–Newton steps of the trim's least squares (one is exact for an affine ``f``).
 TRIM_STEPS = 4
@@ -372,7 +373,7 @@ def _feedback_column_sums(a0):
     return jnp.max(jnp.sum(jnp.abs(a0[..., :3, :]), -2), initial=0.0)
 
 
-@jax.jit
+@jit
 def _feedback_bound(model, velocities):
     def rows(one):
         return _feedback_column_sums(error_dynamics(one, velocities)[0])
@@ -414,7 +415,7 @@ class TrimmedPlans:
         return self.trims
 
 
-@jax.jit
+@jit
 def _trimmed(model, velocities):
     trim = model.trim(velocities)
     a0, _, _ = error_dynamics(model, velocities, trim)
@@ -444,13 +445,13 @@ def check_vehicle(vehicle, where, *, unbatched=False):
                         f"VehicleModel, got batch shape {vehicle.batch_shape}")
 
 
-@jax.jit
+@jit
 def trim_jit(model, velocities):
     """``model.trim(velocities)`` as one compiled program (for host-side callers)."""
     return model.trim(velocities)
 
 
-@jax.jit
+@jit
 def _trim_report(model, velocities):
     trim = model.trim(velocities)
     a0, _, _ = error_dynamics(model, velocities, trim)

@@ -15,6 +15,7 @@ from ._obstacles import polyline_hits
 from ._plan import Plan, arc, compose, rotation, start_poses
 from ._dynamics import dtype_of
 from ._model import check_vehicle, warn_trims
+from ._jit import jit
 
 
 @functools.partial(jax.tree_util.register_dataclass, data_fields=["local", "pose"],
@@ -70,7 +71,7 @@ def _schedule(durations, times, dt):
     return steps, maneuver, at
 
 
-@functools.partial(jax.jit, static_argnames=("slots",))
+@functools.partial(jit, static_argnames=("slots",))
 def _simulate_chunk(vehicle, velocities, pose0, starts, steps, maneuver, step_start, slot,
                     keys, initial, slots):
     # A symmetric square root of W_ν: valid for any PSD noise, singular included.

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
+from ._jit import jit
 
 
 class Obstacle(abc.ABC):
@@ -228,7 +229,7 @@ def polyline_hits(points, obstacles):
     return _polyline_hits(jnp.asarray(points), check_obstacles(obstacles))
 
 
-@jax.jit
+@jit
 def _polyline_hits(points, obstacles):
     p0, p1 = points[..., :-1, None, :], points[..., 1:, None, :]
     hit = jnp.zeros(points.shape[:-2], bool)

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._batching import flat, flat_inputs, grid_squarings, host_squarings, steps_for, time_mode
+from ._batching import (flat, flat_inputs, grid_squarings, host_squarings, steps_for,
+                        time_mode, vmap_rows)
 from ._dynamics import dtype_of, error_dynamics, trim_checks
 from ._extended import MEAN_STEP, check_linearization, moments_at
 from ._linalg import congruence, mv, pack_sym, unpack_sym
@@ -17,6 +18,7 @@ from ._moments import RESULTS, Moments, result_code
 from ._plan import Plan, arc, compose, start_poses
 from ._transition import DEFAULT_SQUARINGS, transition
 from ._model import check_vehicle, trimmed_plans, warn_trims
+from ._jit import jit
 
 
 def _take(table, idx):
@@ -152,11 +154,11 @@ def propagate_one(vehicle, velocities, durations, times, mean0, cov0, squarings,
     return Moments(mean, cov, reference, result)
 
 
-@functools.partial(jax.jit, static_argnames=("squarings", "vehicle_batched", "mode"))
+@functools.partial(jit, static_argnames=("squarings", "vehicle_batched", "mode"))
 def _propagate_flat(vehicle, velocities, durations, times, mean0, cov0, squarings,
                     vehicle_batched, mode="general"):
     in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, 0, None, None)
-    fn = jax.vmap(propagate_one, in_axes=in_axes)
+    fn = vmap_rows(propagate_one, in_axes=in_axes)
     return fn(vehicle, velocities, durations, times, mean0, cov0, squarings, mode)
 
 
@@ -295,7 +297,7 @@ def propagate(vehicle, plan: Plan, times, initial_mean=None, initial_cov=None,
     return out
 
 
-@functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "num_steps",
+@functools.partial(jit, static_argnames=("squarings", "batch", "dtype", "num_steps",
                                              "statistical"))
 def _extended_batched(vehicle, velocities, durations, times, mean0, cov0, *, squarings,
                       batch, dtype, num_steps, statistical=False):
@@ -304,7 +306,7 @@ def _extended_batched(vehicle, velocities, durations, times, mean0, cov0, *, squ
         vehicle, velocities, durations, mean0, cov0, batch, dtype)
     flat_times = flat(times, times.shape[-1:], batch, dtype)
     in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, 0)
-    mean, cov, reference, result = jax.vmap(
+    mean, cov, reference, result = vmap_rows(
         lambda *a: moments_at(*a, num_steps, squarings, statistical), in_axes=in_axes)(
         vehicle, vel, dur, flat_times, mean0, cov0)
     # Invalid runs are NaN throughout.
@@ -315,7 +317,7 @@ def _extended_batched(vehicle, velocities, durations, times, mean0, cov0, *, squ
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), out)
 
 
-@functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "mode"))
+@functools.partial(jit, static_argnames=("squarings", "batch", "dtype", "mode"))
 def _propagate_batched(vehicle, velocities, durations, times, mean0, cov0, *, squarings,
                        batch, dtype, mode):
     """Broadcast everything to ``batch``, flatten it, run the vmapped core, unflatten.

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._batching import flat_inputs, grid_squarings, with_progress
+from ._batching import flat_inputs, grid_squarings, vmap_rows, with_progress
 from ._crossings import position_moments
 from ._estimators import ESTIMATORS, check_estimator
 from ._extended import check_linearization, grid_moments
@@ -27,6 +27,7 @@ from ._propagate import propagate_one
 from ._transition import DEFAULT_SQUARINGS
 from ._dynamics import dtype_of
 from ._model import check_vehicle, warn_trims
+from ._jit import jit
 
 
 def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure,
@@ -75,9 +76,9 @@ def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings,
 def _pass_vmapped(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_batched,
                   squarings, num_times, estimator, log_failure, linearization):
     in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, None)
-    return jax.vmap(lambda *a: _pass_one(*a, squarings, num_times, estimator, log_failure,
-                                         linearization),
-                    in_axes=in_axes)(vehicle, velocities, durations, mean0, cov0, obstacles)
+    return vmap_rows(lambda *a: _pass_one(*a, squarings, num_times, estimator, log_failure,
+                                          linearization),
+                     in_axes=in_axes)(vehicle, velocities, durations, mean0, cov0, obstacles)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7, 8, 9, 10, 11))
@@ -118,7 +119,7 @@ def _pass_rows_jvp(vehicle_batched, squarings, num_times, estimator, log_failure
                    primals, tangents)
 
 
-@functools.partial(jax.jit, static_argnames=("squarings", "batch", "dtype", "num_times",
+@functools.partial(jit, static_argnames=("squarings", "batch", "dtype", "num_times",
                                              "estimator", "log_failure", "linearization"))
 def pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squarings,
                   batch, dtype, num_times, estimator, log_failure, linearization="mean"):
@@ -283,5 +284,5 @@ def pass_probability_from_moments(moments, plan: Plan, obstacles, *, estimator="
                          about_mean=linearization != "reference")
 
 
-_risk_one_jit = jax.jit(_risk_one, static_argnames=("estimator", "log_failure",
-                                                    "about_mean"))
+_risk_one_jit = jit(_risk_one, static_argnames=("estimator", "log_failure",
+                                                "about_mean"))

@@ -32,12 +32,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._batching import host_squarings, progress_bar
+from ._batching import host_squarings, progress_bar, vmap_rows
 from ._obstacles import cast_obstacles, check_obstacles
 from ._plan import Plan, arc, compose, start_poses
 from ._risk import pass_batched
 from ._dynamics import dtype_of
 from ._model import check_vehicle
+from ._jit import jit
 
 #: Slack on the constraints when a result is called feasible: P_pass may fall short of
 #: ``min_pass`` by this much, the goal distance may exceed its tolerance by this fraction.
@@ -57,12 +58,13 @@ def _unpack(z, lo, hi, sway):
     return jnp.stack([x[:, 0], sway, x[:, 1]], -1), x[:, 2]
 
 
-@functools.partial(jax.jit, static_argnames=("squarings", "num_times", "has_heading"))
+@functools.partial(jit, static_argnames=("squarings", "num_times", "has_heading"))
 def _evaluate(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, log_allowed, tol2,
               heading_scale, *, squarings, num_times, has_heading):
     """:func:`_evaluate_one` over the starts: ``z`` (B, 3M), ``sway`` (B, M), ``t0`` (B,);
-    every output gains the leading axis B."""
-    return jax.vmap(lambda zz, ss, tt: _evaluate_one(
+    every output gains the leading axis B (one row without the batching interpreter,
+    :func:`._batching.vmap_rows`)."""
+    return vmap_rows(lambda zz, ss, tt: _evaluate_one(
         zz, vehicle, obstacles, goal, heading, lo, hi, ss, tt, log_allowed, tol2,
         heading_scale, squarings=squarings, num_times=num_times,
         has_heading=has_heading))(z, sway, t0)

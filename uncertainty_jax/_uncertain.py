@@ -16,6 +16,7 @@ from ._moments import MOMENT_FIELDS, RESULTS, Moments, first_failure
 from ._propagate import propagate
 from ._model import VehicleModel
 from ._vehicle import Vehicle
+from ._jit import jit
 
 @functools.partial(jax.tree_util.register_dataclass,
                    data_fields=MOMENT_FIELDS + ["stable"], meta_fields=[])
@@ -58,11 +59,11 @@ def _vehicles_for(make_vehicle, dim, dtype):
     if shape.batch_shape:
         raise ValueError("make_vehicle must return an unbatched vehicle (noise (3, 3)), "
                          f"got batch shape {shape.batch_shape}")
-    return jax.jit(jax.vmap(make_vehicle))
+    return jit(jax.vmap(make_vehicle))
 
 
-_stability = jax.jit(jax.vmap(_hurwitz, in_axes=(0, None)))
-_aggregate = jax.jit(_total)
+_stability = jit(jax.vmap(_hurwitz, in_axes=(0, None)))
+_aggregate = jit(_total)
 
 
 def propagate_uncertain(make_vehicle, nodes, weights, plan, times, initial_mean=None,
