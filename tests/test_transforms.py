@@ -101,6 +101,7 @@ def test_library_jit_passes_its_options_only_where_jax_takes_them(monkeypatch):
     g = _jit.jit(lambda x: jnp.cos(x))
     np.testing.assert_allclose(np.asarray(g(x)), np.cos(np.linspace(0.0, 1.0, 5)), rtol=1e-6)
     assert g._cache_size() >= 1
+    assert "cos" in g.lower(x).as_text()  # jax.jit's own methods are there too
 
 
 def test_invalid_values_under_jit_are_flagged(tank, paper):

@@ -71,6 +71,12 @@ class _Jitted:
         traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs)))
         return (self._plain if traced else self._tuned)(*args, **kwargs)
 
+    def __getattr__(self, name):
+        # ``lower``, ``trace``, ``eval_shape``, ...: those of the version with the options.
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self._tuned, name)
+
     def _cache_size(self):
         """Compiled programs held, both versions together."""
         size = self._plain._cache_size()
