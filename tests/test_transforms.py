@@ -104,6 +104,25 @@ def test_library_jit_passes_its_options_only_where_jax_takes_them(monkeypatch):
     assert "cos" in g.lower(x).as_text()  # jax.jit's own methods are there too
 
 
+def test_vmap_rows_equals_vmap_for_one_row_and_many():
+    from uncertainty_jax._batching import vmap_rows
+
+    def fn(tree, scale):
+        return {"s": jnp.sum(tree["a"] * scale) + tree["b"], "v": tree["a"] * tree["b"]}
+
+    rng = np.random.default_rng(7)
+    for rows in (1, 3):
+        tree = {"a": jnp.asarray(rng.normal(size=(rows, 4))),
+                "b": jnp.asarray(rng.normal(size=(rows,)))}
+        scale = jnp.asarray(rng.normal(size=(4,)))
+        got = vmap_rows(fn, in_axes=(0, None))(tree, scale)
+        want = jax.vmap(fn, in_axes=(0, None))(tree, scale)
+        for key in ("s", "v"):
+            assert got[key].shape == want[key].shape
+            np.testing.assert_allclose(np.asarray(got[key]), np.asarray(want[key]),
+                                       rtol=1e-14)
+
+
 def test_invalid_values_under_jit_are_flagged(tank, paper):
     f = jax.jit(lambda v, d, t: uj.propagate(tank, uj.Plan(v, d), t))
     ok = f(paper.velocities, paper.durations, jnp.array([1.0, 30.0]))

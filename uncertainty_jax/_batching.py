@@ -42,10 +42,11 @@ def flat_inputs(vehicle, velocities, durations, mean0, cov0, batch, dtype):
 
 def vmap_rows(fn, in_axes=0):
     """``jax.vmap(fn, in_axes)`` over leading axes, except that a batch of one row calls
-    ``fn`` on that row directly and adds the axis back: the same values, traced without
-    the batching interpreter (which halved the tracing of the tuner's first call, 19.3
-    to 9.9 s, and cut that of a first P_pass from 3.9 to 1.6 s, measured). ``in_axes``:
-    0 or None per argument, as in ``jax.vmap``."""
+    ``fn`` on that row directly and adds the axis back: the same values (to rounding:
+    XLA may fuse the two programs differently), traced without the batching interpreter
+    (which halved the tracing of the tuner's first call, 19.3 to 9.9 s, and cut that of
+    a first P_pass from 3.9 to 1.6 s, measured). ``in_axes``: 0 or None per argument,
+    as in ``jax.vmap``."""
     def call(*args):
         axes = in_axes if isinstance(in_axes, (tuple, list)) else (in_axes,) * len(args)
         sizes = {x.shape[0] for a, ax in zip(args, axes) if ax == 0

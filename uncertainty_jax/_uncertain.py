@@ -18,6 +18,7 @@ from ._model import VehicleModel
 from ._vehicle import Vehicle
 from ._jit import jit
 
+
 @functools.partial(jax.tree_util.register_dataclass,
                    data_fields=MOMENT_FIELDS + ["stable"], meta_fields=[])
 @dataclasses.dataclass(frozen=True)
