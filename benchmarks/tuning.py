@@ -138,41 +138,51 @@ def random_starts(uj, rng, start, goal, count, lo, hi):
 
 
 def batch_scaling(uj, vehicle, sc, rng, count, lo, hi, one_wall):
-    """``count`` starts in one ``tune_plans`` call (lockstep, one batched program) against
-    the same starts tuned one after another by ``tune_plan`` (the single-start program)."""
+    """``count`` starts in one ``tune_plans`` call (lockstep), with its default pruning
+    (successive halving) and without it, against the same starts tuned one after another
+    by ``tune_plan`` (the single-start program); wall times after compilation."""
     starts = random_starts(uj, rng, sc["start"], sc["goal"], count - 1, lo, hi)
     args = (vehicle, starts, sc["obstacles"], sc["goal"], sc["tol"], sc["min_pass"])
+    kw = dict(goal_heading=sc.get("heading"), heading_tolerance=0.1, **BOUNDS,
+              progress=False)
     t = time.perf_counter()
-    uj.tune_plans(*args, **BOUNDS, progress=False)
+    uj.tune_plans(*args, **kw)
     first = time.perf_counter() - t
-    walls = []
-    for _ in range(2):
-        t = time.perf_counter()
-        _, info = uj.tune_plans(*args, **BOUNDS, progress=False)
-        walls.append(time.perf_counter() - t)
+    runs = {}
+    for prune in (True, False):
+        walls = []
+        for _ in range(2):
+            t = time.perf_counter()
+            _, info = uj.tune_plans(*args, prune=prune, **kw)
+            walls.append(time.perf_counter() - t)
+        best = info["best"]
+        runs[prune] = {"wall_s": float(np.median(walls)), "walls_s": walls,
+                       "ratio_to_one_start": float(np.median(walls)) / one_wall,
+                       "best_total_time": float(info["objective"][best]),
+                       "best_feasible": bool(info["feasible"][best]),
+                       "pruned": int(np.sum(info["pruned"])),
+                       "iterations_max": int(np.max(info["iterations"])),
+                       "feasible": int(np.sum(info["feasible"])),
+                       "converged": int(np.sum(info["converged"]))}
     t = time.perf_counter()
     loop = []
     for b in range(count):
         _, one = uj.tune_plan(vehicle, uj.Plan(starts.velocities[b], starts.durations[b]),
-                              sc["obstacles"], sc["goal"], sc["tol"], sc["min_pass"], **BOUNDS)
+                              sc["obstacles"], sc["goal"], sc["tol"], sc["min_pass"],
+                              **{k: v for k, v in kw.items() if k != "progress"})
         loop.append(one)
     loop_wall = time.perf_counter() - t
-    best = info["best"]
+    feasible = [o["objective"] for o in loop if o["feasible"]]
     out = {"scenario": sc["name"], "starts": count, "first_call_s": first,
-           "wall_s": float(np.median(walls)), "walls_s": walls,
-           "loop_wall_s": loop_wall, "one_start_wall_s": one_wall,
-           "ratio_to_one_start": float(np.median(walls)) / one_wall,
-           "ratio_to_loop": float(np.median(walls)) / loop_wall,
-           "iterations_max": int(np.max(info["iterations"])),
-           "iterations_mean": float(np.mean(info["iterations"])),
-           "feasible": int(np.sum(info["feasible"])),
-           "converged": int(np.sum(info["converged"])),
-           "best_total_time": float(info["objective"][best]),
-           "loop_best_total_time": float(min(o["objective"] for o in loop if o["feasible"]))}
-    print(f"{count} starts: tune_plans {out['wall_s']:.1f} s (first {first:.0f} s), "
-          f"{out['ratio_to_one_start']:.1f}x one start ({one_wall:.2f} s); a loop of "
-          f"tune_plan {loop_wall:.1f} s; best {out['best_total_time']:.4f} s "
-          f"(loop {out['loop_best_total_time']:.4f} s)", flush=True)
+           "one_start_wall_s": one_wall, "pruned": runs[True], "unpruned": runs[False],
+           "loop_wall_s": loop_wall,
+           "loop_best_total_time": float(min(feasible)) if feasible else None}
+    print(f"{count} starts ({sc['name']}): pruned {runs[True]['wall_s']:.1f} s "
+          f"({runs[True]['ratio_to_one_start']:.1f}x one start, {one_wall:.2f} s; best "
+          f"{runs[True]['best_total_time']:.4f} s), unpruned {runs[False]['wall_s']:.1f} s "
+          f"({runs[False]['ratio_to_one_start']:.1f}x; best "
+          f"{runs[False]['best_total_time']:.4f} s), first call {first:.0f} s; a loop of "
+          f"tune_plan {loop_wall:.1f} s (best {out['loop_best_total_time']})", flush=True)
     return out
 
 

@@ -231,7 +231,13 @@ def test_tuning_benchmark_quick(tmp_path):
     assert ours["p_pass"] >= row["min_pass"] - 1e-3
     assert ours["goal_distance"] <= row["goal_tolerance"] * (1 + 1e-3)
     assert row["tune_plans"]["starts"] == 2 and row["tune_plans"]["feasible"] >= 1
-    # The batch of starts in lockstep against the same starts tuned one by one.
+    # The batch of starts in lockstep, pruned (one of the two ends after 10 rounds) and
+    # not, against the same starts tuned one by one: here every start reaches the same
+    # optimum, so all three find it.
     batch = data["batch"]
-    assert batch["starts"] == 2 and batch["feasible"] >= 1
-    assert batch["best_total_time"] == pytest.approx(batch["loop_best_total_time"], rel=1e-3)
+    assert batch["starts"] == 2
+    assert batch["pruned"]["pruned"] == 1 and batch["unpruned"]["pruned"] == 0
+    for run in (batch["pruned"], batch["unpruned"]):
+        assert run["best_feasible"] and run["feasible"] >= 1
+        assert run["best_total_time"] == pytest.approx(batch["loop_best_total_time"],
+                                                       rel=1e-3)

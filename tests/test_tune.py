@@ -63,6 +63,24 @@ def test_tunes_the_paper_plan_to_a_local_optimum(tank, paper):
 
 
 @pytest.mark.slow
+def test_a_start_through_an_obstacle_is_steered_out(tank):
+    """A straight start whose mean path runs through a box (P_pass 0.009): the risk
+    constraint on the logit of the failure probability still has a gradient there
+    (on log(1 − P_pass) SLSQP stopped at the start, 'Inequality constraints
+    incompatible'). The result is feasible when re-checked with the public functions,
+    converged, and within 2 % of the benchmark's best time for this problem (7.7629 s,
+    32 starts; trust-constr multi-start 7.7630 s)."""
+    box = uj.Polygon([[1.8, -0.35], [2.3, -0.35], [2.3, 0.25], [1.8, 0.25]])
+    start = uj.Plan([[0.3, 0.0, 0.0]] * 3, [4.5, 4.5, 4.5])
+    assert float(uj.pass_probability(tank, start, [box], num_times=151)) < 0.01
+    tuned, info = uj.tune_plan(tank, start, [box], [4.0, 0.0], 0.15, 0.95)
+    assert info["feasible"] and info["converged"], info["message"]
+    assert float(uj.pass_probability(tank, tuned, [box], num_times=151)) >= 0.95 - 1e-3
+    assert np.linalg.norm(_end(tank, tuned)[:2] - [4.0, 0.0]) <= 0.15 * (1 + 1e-3)
+    assert info["objective"] <= 1.02 * 7.7629
+
+
+@pytest.mark.slow
 def test_many_starts_in_one_call_and_an_infeasible_goal(tank, paper):
     vel = np.asarray(paper.velocities)
     starts = uj.Plan(np.stack([vel, vel * np.array([1.1, 1.0, 0.9])]),
@@ -140,6 +158,9 @@ def test_bad_input(tank, paper):
         uj.tune_plan(tank, paper, [WALL], [1.0, 4.0], 0.2, 0.9, steps=0)
     with pytest.raises(TypeError, match="plans must be"):
         uj.tune_plans(tank, paper, [WALL], [1.0, 4.0], 0.2, 0.9)
+    with pytest.raises(TypeError, match="prune must be"):
+        uj.tune_plans(tank, uj.Plan(paper.velocities[None], paper.durations[None]), [WALL],
+                      [1.0, 4.0], 0.2, 0.9, prune="yes")
     with pytest.raises(TypeError, match="plan must be one"):
         uj.tune_plan(tank, uj.Plan(paper.velocities[None], paper.durations[None]), [WALL],
                      [1.0, 4.0], 0.2, 0.9)
@@ -147,13 +168,13 @@ def test_bad_input(tank, paper):
 
 class _Recorder:
     """A fake batched program: answers every row with ``(2 z, Σ z)`` and records the
-    points of each batched call."""
+    starts and points of each batched call."""
 
     def __init__(self, fail_on_call=None):
         self.calls, self.fail_on_call = [], fail_on_call
 
-    def __call__(self, z):
-        self.calls.append(np.array(z))
+    def __call__(self, z, starts):
+        self.calls.append((np.array(starts), np.array(z)))
         if self.fail_on_call == len(self.calls):
             raise FloatingPointError("program failed")
         return 2.0 * z, z.sum(-1)
@@ -162,9 +183,8 @@ class _Recorder:
 def test_lockstep_batches_the_starts_requests():
     from uncertainty_jax._tune import _Lockstep
 
-    count, rows = 5, 8
+    count = 5
     program = _Recorder()
-    z0 = np.zeros((rows, 2))
 
     def solve(b, evaluate):
         # Start b asks for b + 1 points, each twice (the second from the cache).
@@ -175,18 +195,17 @@ def test_lockstep_batches_the_starts_requests():
             assert evaluate(z) is out[-1]
         return out
 
-    results = _Lockstep(program, z0, count, _NoBar()).run(solve)
+    results = _Lockstep(program, count, _NoBar()).run(solve)
     for b, answers in enumerate(results):
         for k, (twice, total) in enumerate(answers):
             np.testing.assert_array_equal(twice, [2 * b, 2 * k])
             assert total == b + k
     # One batched call per round: as many as the longest start's requests, each with
-    # every running start's newest point and the finished starts' last ones.
+    # the newest point of every start still running, in the order of the starts.
     assert len(program.calls) == count
-    for k, z in enumerate(program.calls):
-        for b in range(count):
-            np.testing.assert_array_equal(z[b], [b, min(k, b)])
-        np.testing.assert_array_equal(z[count:], 0.0)
+    for k, (starts, z) in enumerate(program.calls):
+        np.testing.assert_array_equal(starts, np.arange(k, count))
+        np.testing.assert_array_equal(z, [[b, k] for b in range(k, count)])
 
 
 def test_lockstep_sends_the_stragglers_row_by_row():
@@ -203,7 +222,7 @@ def test_lockstep_sends_the_stragglers_row_by_row():
         # Start b asks for 3 + 4 b points: the last ones run alone.
         return [evaluate(np.array([b, k], float)) for k in range(3 + 4 * b)]
 
-    results = _Lockstep(batch, np.zeros((count, 2)), count, _NoBar(), one, tail=1).run(solve)
+    results = _Lockstep(batch, count, _NoBar(), one, tail=1).run(solve)
     for b, answers in enumerate(results):
         for k, (twice, total) in enumerate(answers):
             np.testing.assert_array_equal(twice, [2 * b, 2 * k])
@@ -211,6 +230,42 @@ def test_lockstep_sends_the_stragglers_row_by_row():
     # Batched while two or more starts ask, then only the last start, row by row.
     assert len(batch.calls) == 11 and len(single) == 4
     assert all(b == 3 and z.shape == (1, 2) for b, z in single)
+
+
+def test_lockstep_prunes_to_the_best_scores():
+    """Successive halving: after the rounds of the schedule only the starts of least
+    score go on; the others' next request raises _Pruned in their thread (once), and
+    the batched calls carry only the starts kept."""
+    from uncertainty_jax._tune import _Lockstep, _Pruned
+
+    count = 6
+    program = _Recorder()
+    # Start b's k-th answer scores |b − 2| + 10/(k + 1): start 2 best, then 1 and 3, ...
+    asked = [0] * count
+
+    def score(answer, b):
+        return abs(b - 2) + 10.0 / asked[b]
+
+    def solve(b, evaluate):
+        try:
+            for k in range(12):
+                asked[b] = k + 1
+                evaluate(np.array([b, k], float))
+        except _Pruned:
+            return ("pruned", asked[b])
+        return ("done", asked[b])
+
+    lockstep = _Lockstep(program, count, _NoBar(), prune=[(2, 3), (4, 1)], score=score)
+    results = lockstep.run(solve)
+    # After round 2: 2, then 1 and 3 (a tie, broken by the index); after round 4: 2.
+    assert results[2] == ("done", 12)
+    assert results[1] == ("pruned", 5) and results[3] == ("pruned", 5)
+    for b in (0, 4, 5):
+        assert results[b] == ("pruned", 3)
+    assert lockstep.pruned_at == {0: 2, 4: 2, 5: 2, 1: 4, 3: 4}
+    assert [list(s) for s, _ in program.calls[:2]] == [list(range(count))] * 2
+    assert [list(s) for s, _ in program.calls[2:4]] == [[1, 2, 3]] * 2
+    assert all(list(s) == [2] for s, _ in program.calls[4:]) and len(program.calls) == 12
 
 
 @pytest.mark.parametrize("where", ["start", "program"])
@@ -228,5 +283,5 @@ def test_lockstep_stops_every_start_on_an_error(where):
 
     error = ArithmeticError if where == "start" else FloatingPointError
     with pytest.raises(error, match="failed"):
-        _Lockstep(program, np.zeros((4, 2)), 4, _NoBar()).run(solve)
+        _Lockstep(program, 4, _NoBar()).run(solve)
     assert len(program.calls) <= 3  # nobody went on after the error

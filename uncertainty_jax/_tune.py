@@ -4,13 +4,16 @@ The problem, in the box-normalised variables ``z = (x − lo)/(hi − lo) ∈ [0
 (``x`` the surge speed, yaw rate and duration of each maneuver; sway stays as given):
 
     minimise   T(z)/T₀ = Σ durations / T₀
-    subject to c_pass    = log(1 − P_pass) − log(1 − min_pass)          <= 0
+    subject to c_pass    = logit(1 − P_pass) − logit(1 − min_pass)      <= 0
                c_goal    = (‖end − goal‖² − tol²) / tol²                <= 0
                c_heading = (1 − cos(ψ_end − ψ_goal)) / (1 − cos tolψ) − 1 <= 0  (optional)
                0 <= z <= 1
 
 ``P_pass`` is :func:`pass_probability` with ``log_failure=True`` (accurate where
-``P_pass ≈ 1``), the end pose the exact reference's. The constraints and their Jacobians
+``P_pass ≈ 1``), ``logit(q) = log(q/(1 − q))`` (with ``P_pass`` floored at
+``LOGIT_FLOOR``), the end pose the exact reference's. The logit is ``log(1 − P_pass)``
+near ``P_pass = 1`` and ``−log P_pass`` near 0, where ``log(1 − P_pass)`` is flat: a
+start whose mean path runs through an obstacle is still steered out. The constraints and their Jacobians
 come from one jitted program (reverse mode through the risk, forward mode through the
 closed-form end pose), vmapped over the starts; scipy's SLSQP (Kraft's sequential least
 squares QP) solves the problem on the host from each start.
@@ -19,7 +22,10 @@ The starts run in lockstep: each start's SLSQP runs in its own host thread, and 
 requests for the constraints at a new point wait until every start still running has
 asked (or finished); one batched call of the program then answers them all. So ``B``
 starts cost one compiled program and as many batched calls as the longest start asks
-for points, not ``B`` times the calls of one start.
+for points, not ``B`` times the calls of one start. On a CPU a row of the batch costs
+about a third of a single start's call, so a large batch is made affordable by
+successive halving instead (``prune``): after 10 and 20 rounds only the best quarter,
+then the best two, of the starts go on.
 """
 
 from __future__ import annotations
@@ -46,6 +52,28 @@ FEASIBILITY_SLACK = 1e-3
 #: A feasible result is reported converged (a local optimum) when the projected gradient
 #: of the Lagrangian (in the normalised variables, objective T/T₀) is below this.
 KKT_TOLERANCE = 1e-4
+#: Rows of the largest batched program: a round's requests beyond it go through it in
+#: chunks, so every batch of this many starts or more shares one compiled program.
+MAX_ROWS = 8
+#: Successive halving (``prune``): by default for batches of at least this many starts;
+#: after PRUNE_ROUNDS[i] rounds only the best PRUNE_KEEP[i] of the starts (a fraction
+#: below 1 of the batch, or a number) go on, ranked by their best point's total time
+#: plus PRUNE_PENALTY mean start times per unit of scaled constraint violation.
+PRUNE_MIN_STARTS = 8
+PRUNE_ROUNDS = (10, 20)
+PRUNE_KEEP = (0.25, 2)
+PRUNE_PENALTY = 1.0
+#: P_pass below this counts as this in the risk constraint's logit (finite gradients).
+LOGIT_FLOOR = 1e-12
+
+
+def _prune_schedule(count):
+    """``(round, keep)`` pairs of the default successive halving for ``count`` starts."""
+    out = []
+    for rnd, keep in zip(PRUNE_ROUNDS, PRUNE_KEEP):
+        k = int(np.ceil(keep * count)) if keep < 1 else int(keep)
+        out.append((rnd, max(min(k, count), 1)))
+    return out
 
 
 def _end_pose(velocities, durations):
@@ -98,8 +126,13 @@ def _evaluate_one(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, log_al
     bad = ~jnp.isfinite(lf)
     lf = jnp.where(bad, 0.0, lf)
     g_lf = jnp.where(bad | ~jnp.isfinite(g_lf), 0.0, g_lf)
-    c = jnp.concatenate([jnp.stack([lf - log_allowed]), geometry(z)])
-    jac = jnp.concatenate([g_lf[None], jax.jacfwd(geometry)(z)])
+    # The risk constraint on the logit of the failure probability, log((1 − P)/P): it is
+    # log(1 − P) where P_pass ≈ 1 (accurate there, from log_failure), and −log P where
+    # P_pass ≈ 0, whose gradient ∇P/P still steers a plan whose mean path runs through
+    # an obstacle (log(1 − P) is flat there, and SLSQP's first steps went astray).
+    p = jnp.maximum(-jnp.expm1(lf), LOGIT_FLOOR)
+    c = jnp.concatenate([jnp.stack([lf - jnp.log(p) - log_allowed]), geometry(z)])
+    jac = jnp.concatenate([(g_lf / p)[None], jax.jacfwd(geometry)(z)])
     objective = lambda zz: jnp.sum(_unpack(zz, lo, hi, sway)[1]) / t0  # noqa: E731
     f, g_f = jax.value_and_grad(objective)(z)
     return f, g_f, c, jac, lf, _end_pose(*_unpack(z, lo, hi, sway))
@@ -134,15 +167,26 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
                min_pass: float, *, goal_heading=None, heading_tolerance: float = 0.1,
                speed_bounds=(0.05, 0.5), yaw_rate_bounds=(-0.4, 0.4),
                duration_bounds=(0.5, 30.0), steps: int = 300, num_times: int = 151,
-               progress: bool | None = None):
+               prune: bool | None = None, progress: bool | None = None):
     """Tune many starting plans: each to a local optimum of the problem in the module
     docstring (SLSQP on the jitted constraint program); every result, and the best.
 
-    The starts run in lockstep (module docstring): one compiled program, vmapped over the
-    starts padded to a power of two (1, 2, 4, 8, ... rows; each such size compiles once
-    per obstacle list's shape), called once per round of the starts' requests. On a CPU a
-    row still costs most of a single start's evaluation, so a batch is cheaper than a loop
-    of :func:`tune_plan` by what vectorising the rows gains (``benchmarks/tuning.py``).
+    The starts run in lockstep (module docstring): one compiled program, vmapped over
+    the starts padded to a power of two of at most ``MAX_ROWS`` (1, 2, 4 or 8 rows; each
+    size compiles once per obstacle list's shape), called once per round of the starts'
+    requests (in chunks of its rows, for larger batches). On a CPU a row still costs
+    most of a single start's evaluation, so a batch is cheaper than a loop of
+    :func:`tune_plan` only by what vectorising the rows gains; what makes a large batch
+    affordable is ``prune``.
+
+    **Pruning** (successive halving: K. Jamieson & A. Talwalkar, *Non-stochastic best arm
+    identification and hyperparameter optimization*, AISTATS 2016). After
+    ``PRUNE_ROUNDS`` rounds (10 and 20), only the best quarter of the starts, then the
+    best two, go on, ranked by the best point each has been answered: its total time plus
+    ``PRUNE_PENALTY`` mean start times per unit of scaled constraint violation. A pruned
+    start returns its best iterate so far, with ``pruned = True`` and ``converged =
+    False``. The best start may be among the pruned ones if its first 10 rounds ranked
+    it low; ``prune=False`` runs every start to its own end.
 
     **Arguments:**
 
@@ -156,7 +200,9 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     - ``speed_bounds``, ``yaw_rate_bounds``, ``duration_bounds``: ``(low, high)``; they
       hold exactly for every returned plan (durations > 0).
     - ``steps``: at most this many SLSQP iterations per start; ``num_times``: the risk's
-      time grid; ``progress``: a tqdm bar over the starts (default: 8 or more).
+      time grid; ``prune``: successive halving of the starts (above; default: for
+      ``PRUNE_MIN_STARTS`` = 8 starts or more); ``progress``: a tqdm bar over the starts
+      (default: 8 or more).
 
     **Returns:** ``(tuned, info)``: ``tuned`` a :class:`Plan` (B,) and ``info`` a dict of
     arrays over the starts:
@@ -168,7 +214,8 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
       Lagrangian, ``kkt_residual``, is below ``KKT_TOLERANCE`` (whatever SLSQP's reason
       for stopping, in ``message``: at an optimum it often reports a failed line search);
     - ``violation``: the largest scaled constraint violation (0 where feasible);
-      ``message``: SLSQP's reason for stopping; ``iterations``;
+      ``message``: SLSQP's reason for stopping; ``iterations``; ``pruned``: the start
+      was ended by ``prune`` (then not converged, with its best iterate);
     - ``history``: per start, a dict of per-iteration lists ``objective``, ``p_pass``,
       ``goal_distance``;
     - ``best``: the index of the feasible start of least time (of least violation if
@@ -214,6 +261,8 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     if isinstance(num_times, bool) or not isinstance(num_times, (int, np.integer)) \
             or num_times < 3:
         raise ValueError(f"num_times must be an int >= 3, got {num_times!r}")
+    if prune is not None and not isinstance(prune, (bool, np.bool_)):
+        raise TypeError(f"prune must be True, False or None, got {prune!r}")
 
     dtype = dtype_of(vehicle, plans.velocities)
     vel0 = np.asarray(plans.velocities, np.float64)
@@ -230,7 +279,7 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     squarings = host_squarings(vehicle, extreme, np.full(m, hi[2]),
                                np.array([hi[2] * m / (num_times - 1)] * 2))
     obstacles = cast_obstacles(obstacles, dtype)
-    log_allowed = float(np.log1p(-float(min_pass)))
+    log_allowed = float(np.log1p(-float(min_pass)) - np.log(float(min_pass)))  # its logit
     tol2 = float(goal_tolerance) ** 2
     heading_scale = float(1.0 - np.cos(heading_tolerance)) if has_heading else 1.0
     as_dtype = lambda x: jnp.asarray(x, dtype)  # noqa: E731
@@ -243,19 +292,39 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     x0 = np.clip(np.stack([vel0[:, :, 0], vel0[:, :, 2], dur0], -1), lo, hi)  # (B, M, 3)
     t0 = np.sum(x0[:, :, 2], -1)
     z0 = ((x0 - lo) / (hi - lo)).reshape(count, -1)
-    # Rows of the batched program: the starts, padded to a power of two with copies of the
-    # first, so that nearby numbers of starts share one compiled program.
-    rows = 1 << (count - 1).bit_length()
-    pad = lambda x: np.concatenate([x, np.repeat(x[:1], rows - count, 0)])  # noqa: E731
-    sway_rows, t0_rows = as_dtype(pad(sway)), as_dtype(pad(t0))
+    # Rows of the batched program: a power of two (so that nearby numbers of starts share
+    # one compiled program), at most MAX_ROWS; a round's requests go through it in chunks,
+    # the last one padded with copies of its first row.
+    rows = min(MAX_ROWS, 1 << (count - 1).bit_length())
 
-    def evaluate_rows(z, sway_rows=sway_rows, t0_rows=t0_rows):
-        out = _evaluate(as_dtype(z), sway=sway_rows, t0=t0_rows, **consts, **static)
-        return tuple(np.asarray(v, np.float64) for v in out)
+    def run_program(z, idx):
+        out = _evaluate(as_dtype(z), sway=as_dtype(sway[idx]), t0=as_dtype(t0[idx]),
+                        **consts, **static)
+        return [np.asarray(v, np.float64) for v in out]
+
+    def evaluate_rows(z, starts):
+        parts = []
+        for i in range(0, len(starts), rows):
+            idx, zz = starts[i:i + rows], z[i:i + rows]
+            n = idx.shape[0]
+            out = run_program(np.concatenate([zz, np.repeat(zz[:1], rows - n, 0)]),
+                              np.concatenate([idx, np.repeat(idx[:1], rows - n)]))
+            parts.append([v[:n] for v in out])
+        return tuple(np.concatenate(vs) for vs in zip(*parts))
 
     def evaluate_one(z, b):
-        return evaluate_rows(z, sway_rows[b:b + 1], t0_rows[b:b + 1])
+        return tuple(run_program(z, np.array([b])))
 
+    def score(answer, b):
+        # Successive halving ranks the starts by their best point so far: its total time
+        # with the scaled constraint violation as a penalty in units of the mean start's
+        # time (an exact-penalty merit).
+        f, _, c, *_ = answer
+        return float(f) * t0[b] + PRUNE_PENALTY * t_scale * max(0.0, float(np.max(c)))
+
+    t_scale = float(np.mean(t0))
+    prune = _prune_schedule(count) if (count >= PRUNE_MIN_STARTS if prune is None
+                                       else bool(prune)) else ()
     # Stragglers go row by row through the one-row program only where this process has
     # compiled it (a tune of the same shape ran before): compiling it for them costs more
     # than it saves within one call (benchmarks/README.md).
@@ -263,7 +332,7 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     tail = max(1, rows // 4) if rows >= 4 and shape_key in _ONE_ROW_COMPILED else 0
     show = count >= 8 if progress is None else bool(progress)
     with progress_bar(count, show, desc="tune_plans", unit="start") as bar:
-        results = _Lockstep(evaluate_rows, pad(z0), count, bar, evaluate_one, tail).run(
+        results = _Lockstep(evaluate_rows, count, bar, evaluate_one, tail, prune, score).run(
             lambda b, evaluate: _solve(minimize, evaluate, z0[b], steps, lo, hi, sway[b],
                                        goal, float(goal_tolerance), float(min_pass),
                                        goal_heading, heading_tolerance))
@@ -272,7 +341,7 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     vel = np.stack([r["velocities"] for r in results])
     dur = np.stack([r["durations"] for r in results])
     keys = ("objective", "p_pass", "goal_distance", "heading_error", "feasible", "converged",
-            "violation", "kkt_residual", "iterations")
+            "violation", "kkt_residual", "iterations", "pruned")
     info = {k: np.asarray([r[k] for r in results]) for k in keys}
     info["message"] = [r["message"] for r in results]
     info["history"] = [r["history"] for r in results]
@@ -297,37 +366,66 @@ class _Lockstep:
     """Run ``solve(b, evaluate)`` for every start ``b`` in its own thread, answering the
     starts' ``evaluate(z)`` requests together in batched calls of ``evaluate_rows``.
 
-    A batched call is made once every start still running has asked for a point (a
-    finished start's row keeps its last point). Each start sees the values the program
-    gives its row, which do not depend on the other rows' points. Once at most ``tail``
-    starts are left, their rows go one by one through ``evaluate_one`` (the one-row
-    program), so that a start that needs many more iterations than the others does not
-    keep the whole batch running; its values then differ from the batch's by rounding,
-    and when that happens depends on when the others finish. An error in a start or in
-    the program stops every start and is raised on the calling thread.
+    A round is made once every start still running has asked for a point:
+    ``evaluate_rows(z, starts)`` with the asked points ``z`` (n, ·) of the starts
+    ``starts`` (n,) in increasing order, returning a tuple of arrays with leading axis n.
+    Each start sees the values the program gives its row, which do not depend on the
+    other rows' points. Once at most ``tail`` starts are left, their rows go one by one
+    through ``evaluate_one(z, b)`` (the one-row program), so that a start that needs many
+    more iterations than the others does not keep the whole batch running; its values
+    then differ from the batch's by rounding, and when that happens depends on when the
+    others finish.
+
+    **Pruning** (successive halving; K. Jamieson & A. Talwalkar, AISTATS 2016): after
+    the rounds of ``prune`` (a sequence of ``(round, keep)``), only the ``keep`` starts
+    of least ``score`` (the least, over the points each was answered, of
+    ``score(answer, b)``) still running go on; the next request of each other one raises
+    :class:`_Pruned` in its thread, for ``solve`` to end that start with what it has.
+
+    An error in a start or in the program stops every start and is raised on the calling
+    thread.
     """
 
-    def __init__(self, evaluate_rows, z_rows, count, bar, evaluate_one=None, tail=0):
+    def __init__(self, evaluate_rows, count, bar, evaluate_one=None, tail=0, prune=(),
+                 score=None):
         self._evaluate_rows = evaluate_rows
         self._evaluate_one = evaluate_one
         self._tail = tail
-        self._z = np.array(z_rows, np.float64)
+        self._prune = sorted(prune)
+        self._score_of = score
+        self._score = np.full(count, np.inf)
         self._count = count
         self._bar = bar
         self._cond = threading.Condition()
         self._asked = {}    # start -> the point it waits on
         self._answers = {}  # start -> the program's outputs for its row
         self._running = set(range(count))
+        self._pruned = set()
         self._failed = None
+        self.rounds = 0
+        self.pruned_at = {}  # start -> the round after which it was pruned
 
     def _ask(self, b, z):
         with self._cond:
+            if b in self._pruned:
+                raise _Pruned
             self._asked[b] = np.array(z, np.float64)
             self._cond.notify_all()
             self._cond.wait_for(lambda: b in self._answers or self._failed is not None)
             if b not in self._answers:
                 raise _Stopped
             return self._answers.pop(b)
+
+    def _apply_pruning(self):
+        """Called with the lock held, after a round."""
+        while self._prune and self.rounds >= self._prune[0][0]:
+            _, keep = self._prune.pop(0)
+            alive = sorted(self._running - self._pruned, key=lambda b: (self._score[b], b))
+            for b in alive[max(int(keep), 1):]:
+                self._pruned.add(b)
+                self.pruned_at[b] = self.rounds
+                # Its next request raises; until then it is not waited for.
+                self._running.discard(b)
 
     def run(self, solve):
         results = [None] * self._count
@@ -357,19 +455,23 @@ class _Lockstep:
                                         or set(self._asked) >= self._running)
                     if self._failed is not None or not self._running:
                         break
-                    asked, self._asked = self._asked, {}
-                    for b, z in asked.items():
-                        self._z[b] = z
-                    z = self._z.copy()
+                    asked = {b: self._asked.pop(b) for b in sorted(self._running)}
+                starts = np.fromiter(asked, int, len(asked))
+                z = np.stack([asked[b] for b in starts])
                 if self._evaluate_one is not None and len(asked) <= self._tail:
                     # A few stragglers: one row each costs less than the whole batch.
-                    answers = {b: tuple(v[0] for v in self._evaluate_one(z[b:b + 1], b))
-                               for b in asked}
+                    answers = {b: tuple(v[0] for v in self._evaluate_one(z[i:i + 1], b))
+                               for i, b in enumerate(starts)}
                 else:
-                    out = self._evaluate_rows(z)
-                    answers = {b: tuple(v[b] for v in out) for b in asked}
+                    out = self._evaluate_rows(z, starts)
+                    answers = {b: tuple(v[i] for v in out) for i, b in enumerate(starts)}
                 with self._cond:
+                    self.rounds += 1
+                    if self._score_of is not None:
+                        for b, ans in answers.items():
+                            self._score[b] = min(self._score[b], self._score_of(ans, b))
                     self._answers.update(answers)
+                    self._apply_pruning()
                     self._cond.notify_all()
         except BaseException as exc:  # the program failed, or the user interrupted
             with self._cond:
@@ -386,6 +488,10 @@ class _Lockstep:
 
 class _Stopped(Exception):
     """Raised in a start's thread when the lockstep stops on an error elsewhere."""
+
+
+class _Pruned(Exception):
+    """Raised in a start's thread when the lockstep's pruning has ended that start."""
 
 
 def _cached(fn):
@@ -414,15 +520,6 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
         _, _, c, _, lf, end = evaluate(z)
         seen.append((np.array(z, np.float64), c.copy(), float(lf), end.copy()))
 
-    record(z0)
-    res = minimize(lambda z: float(evaluate(z)[0]), z0, jac=lambda z: evaluate(z)[1],
-                   bounds=[(0.0, 1.0)] * n, method="SLSQP", callback=record,
-                   constraints=[{"type": "ineq", "fun": lambda z: -evaluate(z)[2],
-                                 "jac": lambda z: -evaluate(z)[3]}],
-                   options={"maxiter": int(steps), "ftol": 1e-10})
-    final = np.clip(np.asarray(res.x, np.float64), 0.0, 1.0)
-    record(final)
-
     def judge(z, c, lf, end):
         x = lo + (hi - lo) * z.reshape(-1, 3)
         vel = np.stack([x[:, 0], sway, x[:, 1]], -1)
@@ -439,25 +536,49 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
                     p_pass=p_pass, goal_distance=dist, heading_error=heading_error,
                     feasible=bool(ok), violation=0.0 if ok else violation)
 
-    out = judge(*seen[-1])
-    if not out["feasible"]:
+    record(z0)
+    try:
+        res = minimize(lambda z: float(evaluate(z)[0]), z0, jac=lambda z: evaluate(z)[1],
+                       bounds=[(0.0, 1.0)] * n, method="SLSQP", callback=record,
+                       constraints=[{"type": "ineq", "fun": lambda z: -evaluate(z)[2],
+                                     "jac": lambda z: -evaluate(z)[3]}],
+                       options={"maxiter": int(steps), "ftol": 1e-10})
+        final = np.clip(np.asarray(res.x, np.float64), 0.0, 1.0)
+        record(final)
+    except _Pruned:
+        res = None
+
+    def best_iterate():
         cands = [judge(*it) for it in seen]
         feas = [c for c in cands if c["feasible"]]
-        out = min(feas, key=lambda c: c["objective"]) if feas \
+        return min(feas, key=lambda c: c["objective"]) if feas \
             else min(cands, key=lambda c: c["violation"])
-        z_out = None
-    else:
-        z_out = final
-    out["kkt_residual"] = _kkt_residual(evaluate, z_out) if z_out is not None else np.inf
+
+    history = lambda its: {k: [judge(*it)[k] for it in its]  # noqa: E731
+                           for k in ("objective", "p_pass", "goal_distance")}
+    if res is None:  # pruned: its best iterate so far, not judged for convergence
+        out = best_iterate()
+        out.update(kkt_residual=np.inf, converged=False, pruned=True,
+                   message="pruned: ranked below the starts kept (successive halving)",
+                   iterations=len(seen) - 1, history=history(seen))
+        return out
+    out = judge(*seen[-1])
+    z_out = final
+    if not out["feasible"]:
+        out, z_out = best_iterate(), None
+    try:
+        out["kkt_residual"] = _kkt_residual(evaluate, z_out) if z_out is not None \
+            else np.inf
+    except _Pruned:  # pruned after SLSQP had stopped: its result, not judged
+        out["kkt_residual"] = np.inf
     # Converged is judged by the KKT residual, not by SLSQP's exit: at an optimum SLSQP
     # often ends with "Positive directional derivative for linesearch" (rounding defeats
     # its line search there), and the batch's rows differ from a single start's by rounding.
     out["converged"] = bool(out["feasible"] and out["kkt_residual"] <= KKT_TOLERANCE)
     out["message"] = str(res.message)
     out["iterations"] = int(res.nit)
-    iterates = [judge(*it) for it in seen[:-1]]
-    out["history"] = {k: [it[k] for it in iterates]
-                      for k in ("objective", "p_pass", "goal_distance")}
+    out["pruned"] = False
+    out["history"] = history(seen[:-1])
     return out
 
 
