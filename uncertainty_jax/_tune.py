@@ -13,8 +13,8 @@ The problem, in the box-normalised variables ``z = (x − lo)/(hi − lo) ∈ [0
 ``P_pass ≈ 1``), ``logit(q) = log(q/(1 − q))`` (with ``P_pass`` floored at
 ``LOGIT_FLOOR``), the end pose the exact reference's. The logit is ``log(1 − P_pass)``
 near ``P_pass = 1`` and ``−log P_pass`` near 0, where ``log(1 − P_pass)`` is flat: a
-start whose mean path runs through an obstacle is still steered out. The constraints and their Jacobians
-come from one jitted program (reverse mode through the risk, forward mode through the
+start whose mean path runs through an obstacle is still steered out. The constraints
+and their Jacobians come from one jitted program (reverse mode through the risk, forward mode through the
 closed-form end pose), vmapped over the starts; scipy's SLSQP (Kraft's sequential least
 squares QP) solves the problem on the host from each start.
 
@@ -87,19 +87,19 @@ def _unpack(z, lo, hi, sway):
 
 
 @functools.partial(jit, static_argnames=("squarings", "num_times", "has_heading"))
-def _evaluate(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, log_allowed, tol2,
+def _evaluate(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, logit_allowed, tol2,
               heading_scale, *, squarings, num_times, has_heading):
     """:func:`_evaluate_one` over the starts: ``z`` (B, 3M), ``sway`` (B, M), ``t0`` (B,);
     every output gains the leading axis B (one row without the batching interpreter,
     :func:`._batching.vmap_rows`)."""
     return vmap_rows(lambda zz, ss, tt: _evaluate_one(
-        zz, vehicle, obstacles, goal, heading, lo, hi, ss, tt, log_allowed, tol2,
+        zz, vehicle, obstacles, goal, heading, lo, hi, ss, tt, logit_allowed, tol2,
         heading_scale, squarings=squarings, num_times=num_times,
         has_heading=has_heading))(z, sway, t0)
 
 
-def _evaluate_one(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, log_allowed, tol2,
-                  heading_scale, *, squarings, num_times, has_heading):
+def _evaluate_one(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, logit_allowed,
+                  tol2, heading_scale, *, squarings, num_times, has_heading):
     """``(objective, its gradient, constraints (C,), their Jacobian (C, 3M), log_fail,
     end pose (3,))``."""
     dtype = z.dtype
@@ -131,7 +131,7 @@ def _evaluate_one(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, log_al
     # P_pass ≈ 0, whose gradient ∇P/P still steers a plan whose mean path runs through
     # an obstacle (log(1 − P) is flat there, and SLSQP's first steps went astray).
     p = jnp.maximum(-jnp.expm1(lf), LOGIT_FLOOR)
-    c = jnp.concatenate([jnp.stack([lf - jnp.log(p) - log_allowed]), geometry(z)])
+    c = jnp.concatenate([jnp.stack([lf - jnp.log(p) - logit_allowed]), geometry(z)])
     jac = jnp.concatenate([(g_lf / p)[None], jax.jacfwd(geometry)(z)])
     objective = lambda zz: jnp.sum(_unpack(zz, lo, hi, sway)[1]) / t0  # noqa: E731
     f, g_f = jax.value_and_grad(objective)(z)
@@ -279,13 +279,13 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     squarings = host_squarings(vehicle, extreme, np.full(m, hi[2]),
                                np.array([hi[2] * m / (num_times - 1)] * 2))
     obstacles = cast_obstacles(obstacles, dtype)
-    log_allowed = float(np.log1p(-float(min_pass)) - np.log(float(min_pass)))  # its logit
+    logit_allowed = float(np.log1p(-float(min_pass)) - np.log(float(min_pass)))
     tol2 = float(goal_tolerance) ** 2
     heading_scale = float(1.0 - np.cos(heading_tolerance)) if has_heading else 1.0
     as_dtype = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     consts = dict(vehicle=vehicle, obstacles=obstacles, goal=as_dtype(goal),
                   heading=as_dtype(goal_heading if has_heading else 0.0),
-                  lo=as_dtype(lo), hi=as_dtype(hi), log_allowed=as_dtype(log_allowed),
+                  lo=as_dtype(lo), hi=as_dtype(hi), logit_allowed=as_dtype(logit_allowed),
                   tol2=as_dtype(tol2), heading_scale=as_dtype(heading_scale))
     static = dict(squarings=squarings, num_times=int(num_times), has_heading=has_heading)
 
@@ -323,8 +323,8 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
         return float(f) * t0[b] + PRUNE_PENALTY * t_scale * max(0.0, float(np.max(c)))
 
     t_scale = float(np.mean(t0))
-    prune = _prune_schedule(count) if (count >= PRUNE_MIN_STARTS if prune is None
-                                       else bool(prune)) else ()
+    schedule = _prune_schedule(count) if (count >= PRUNE_MIN_STARTS if prune is None
+                                          else bool(prune)) else ()
     # Stragglers go row by row through the one-row program only where this process has
     # compiled it (a tune of the same shape ran before): compiling it for them costs more
     # than it saves within one call (benchmarks/README.md).
@@ -332,7 +332,8 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     tail = max(1, rows // 4) if rows >= 4 and shape_key in _ONE_ROW_COMPILED else 0
     show = count >= 8 if progress is None else bool(progress)
     with progress_bar(count, show, desc="tune_plans", unit="start") as bar:
-        results = _Lockstep(evaluate_rows, count, bar, evaluate_one, tail, prune, score).run(
+        lockstep = _Lockstep(evaluate_rows, count, bar, evaluate_one, tail, schedule, score)
+        results = lockstep.run(
             lambda b, evaluate: _solve(minimize, evaluate, z0[b], steps, lo, hi, sway[b],
                                        goal, float(goal_tolerance), float(min_pass),
                                        goal_heading, heading_tolerance))
