@@ -15,8 +15,9 @@ Three results per scenario, on the same functions:
   feasible result is kept.
 
 The constraints of every result are re-checked with the public functions. Last, on the
-first scenario, ``--batch`` starts (32) in one ``tune_plans`` call against one start and
-against a loop of ``tune_plan`` over the same starts (wall times after compilation).
+first scenario, ``--batch`` starts (32) in one ``tune_plans`` call, pruned (its default
+successive halving) and not, against one start and against a loop of ``tune_plan`` over
+the same starts (wall times after compilation).
 
     python benchmarks/tuning.py            # writes benchmarks/results/tuning.json
     python benchmarks/tuning.py --quick

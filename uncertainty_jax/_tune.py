@@ -401,14 +401,13 @@ class _Lockstep:
         self._asked = {}    # start -> the point it waits on
         self._answers = {}  # start -> the program's outputs for its row
         self._running = set(range(count))
-        self._pruned = set()
         self._failed = None
         self.rounds = 0
         self.pruned_at = {}  # start -> the round after which it was pruned
 
     def _ask(self, b, z):
         with self._cond:
-            if b in self._pruned:
+            if b in self.pruned_at:
                 raise _Pruned
             self._asked[b] = np.array(z, np.float64)
             self._cond.notify_all()
@@ -421,11 +420,10 @@ class _Lockstep:
         """Called with the lock held, after a round."""
         while self._prune and self.rounds >= self._prune[0][0]:
             _, keep = self._prune.pop(0)
-            alive = sorted(self._running - self._pruned, key=lambda b: (self._score[b], b))
+            alive = sorted(self._running, key=lambda b: (self._score[b], b))
             for b in alive[max(int(keep), 1):]:
-                self._pruned.add(b)
-                self.pruned_at[b] = self.rounds
                 # Its next request raises; until then it is not waited for.
+                self.pruned_at[b] = self.rounds
                 self._running.discard(b)
 
     def run(self, solve):
