@@ -70,6 +70,30 @@ def test_polyline_hits_edge_cases():
     assert not bool(polyline_hits(jnp.array([[2.0, 2.0], [3.0, 2.0]]), [square]))
 
 
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_ndtri_derivative_rule(dtype):
+    # Its own JVP rule (1/φ(Φ⁻¹(p)), 0 where clipped) against scipy's ndtri and central
+    # differences of it, from the far lower tail to the upper one.
+    from scipy.special import ndtri
+    from uncertainty_jax._special import ndtri_clipped
+
+    info = jnp.finfo(dtype)
+    p = np.array([1e-300, 1e-30, 1e-8, 0.01, 0.3, 0.5, 0.9, 0.999] if dtype == jnp.float64
+                 else [1e-30, 1e-6, 0.01, 0.3, 0.5, 0.9, 0.999])
+    z, dz = jax.vmap(jax.value_and_grad(ndtri_clipped))(jnp.asarray(p, dtype))
+    rtol = 1e-12 if dtype == jnp.float64 else 2e-5
+    np.testing.assert_allclose(np.asarray(z, np.float64), ndtri(p), rtol=rtol)
+    step = 1e-6 * np.minimum(p, 1 - p)
+    fd = (ndtri(p + step) - ndtri(p - step)) / (2 * step)
+    np.testing.assert_allclose(np.asarray(dz, np.float64), fd, rtol=1e-6 if rtol < 1e-9
+                               else 1e-3)
+    # Clipped at both ends: finite values, zero derivative.
+    edge = jnp.asarray([0.0, 1.0, -0.5], dtype)
+    z, dz = jax.vmap(jax.value_and_grad(ndtri_clipped))(edge)
+    assert np.all(np.isfinite(np.asarray(z))) and np.all(np.asarray(dz) == 0.0)
+    np.testing.assert_allclose(float(z[0]), ndtri(float(info.tiny)), rtol=rtol)
+
 # -- against Monte Carlo of the linearised model ---------------------------------------
 
 @pytest.mark.slow

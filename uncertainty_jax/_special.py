@@ -59,7 +59,22 @@ def log_h(z):
     return jnp.where(z > -8.0, direct, asym)
 
 
+@jax.custom_jvp
 def ndtri_clipped(p):
-    """Φ⁻¹(p) with ``p`` clipped into the open unit interval (finite at 0 and 1)."""
+    """Φ⁻¹(p) with ``p`` clipped into the open unit interval (finite at 0 and 1).
+
+    Its derivative is ``1/φ(Φ⁻¹(p))`` inside the interval and 0 where clipped (a rule of
+    its own: differentiating ``ndtri``'s rational approximations instead put about as much
+    code into a gradient program as the function itself)."""
     info = jnp.finfo(p.dtype)
     return ndtri(jnp.clip(p, info.tiny, 1.0 - info.epsneg))
+
+
+@ndtri_clipped.defjvp
+def _ndtri_clipped_jvp(primals, tangents):
+    (p,), (dp,) = primals, tangents
+    z = ndtri_clipped(p)
+    info = jnp.finfo(p.dtype)
+    inside = (p > info.tiny) & (p < 1.0 - info.epsneg)
+    slope = jnp.where(inside, _SQRT_2PI * jnp.exp(0.5 * jnp.where(inside, z, 0.0) ** 2), 0.0)
+    return z, slope * dp
