@@ -30,17 +30,13 @@ def test_compositions_equal_propagate_on_the_equivalent_plan(tank, library):
 
 
 @pytest.mark.slow
-def test_batch_shapes_times_and_risk(tank, library):
+def test_batch_shapes_and_times(tank, library):
     seqs = library.sample(jax.random.key(0), 12, 4).reshape(3, 4, 4)
     out = library.propagate(seqs)
     assert out.cov.shape == (3, 4, 1, 6, 6)
     times = np.array([1.0, 5.0])
     np.testing.assert_allclose(library.propagate(seqs, times).cov,
                                uj.propagate(tank, library.plan(seqs), times).cov, rtol=1e-12)
-    wall = uj.Segment([1.5, -1.0], [1.5, 1.0])
-    np.testing.assert_allclose(library.pass_probability(seqs, [wall]),
-                               uj.pass_probability(tank, library.plan(seqs), [wall]),
-                               rtol=1e-12)
     jitted = jax.jit(library.propagate)(jnp.asarray(seqs))
     np.testing.assert_allclose(jitted.cov, out.cov, rtol=1e-12)
 
@@ -73,3 +69,107 @@ def test_top_k_seeds_the_tuner(tank):
         library.top_k(seqs, scores, 10)
     with pytest.raises(ValueError, match="scores must have shape"):
         library.top_k(seqs, scores[:-1], 2)
+
+
+# -- P_pass from the per-trim step tables ------------------------------------------------
+
+OBSTACLES = [uj.Segment([0.5, -0.15], [1.8, -0.15]),
+             uj.Polygon([[2.3, 2.3], [3.2, 2.45], [2.3, 2.7]])]
+
+
+@pytest.fixture
+def uneven(tank):
+    trims = np.array([[0.3, 0, 0], [0.3, 0, 0.2], [0.25, 0, -0.2], [0.35, 0, 0.1]])
+    return uj.ManeuverLibrary(tank, trims, np.array([4.0, 6.0, 5.0, 7.0]))
+
+
+def _on_library_grid(tank, library, seq, num_times, linearization):
+    """The library's P_pass rebuilt from `propagate` at the library's grid times (each
+    maneuver in n equal steps) and the estimator on those moments, trapezoid weights."""
+    from uncertainty_jax._obstacles import cast_obstacles
+    from uncertainty_jax._risk import _risk_one_jit
+
+    m = seq.shape[0]
+    n = -(-(num_times - 1) // m)
+    dur = np.asarray(library.durations)[seq]
+    steps = np.repeat(dur / n, n)
+    times = np.concatenate([[0.0], np.cumsum(steps)])
+    plan = library.plan(seq)
+    mo = uj.propagate(tank, plan, times, linearization=linearization)
+    maneuver = np.concatenate([[0], np.repeat(np.arange(m), n)])  # left limits
+    nu_r = np.asarray(plan.velocities)[maneuver]
+    weights = 0.5 * (np.concatenate([[0.0], steps]) + np.concatenate([steps, [0.0]]))
+    obstacles = cast_obstacles(OBSTACLES, jnp.float64)
+    return float(_risk_one_jit(mo.mean, mo.cov, mo.reference, jnp.asarray(nu_r),
+                               jnp.asarray(weights), obstacles, estimator="rice",
+                               log_failure=False,
+                               about_mean=linearization != "reference"))
+
+
+@pytest.mark.parametrize("linearization", [pytest.param("reference", marks=pytest.mark.slow),
+                                           "mean"])
+def test_pass_probability_from_step_tables_equals_propagate_on_its_grid(tank, uneven,
+                                                                          linearization):
+    # Durations 4-7 s, so the grid is uneven; 61 times: 20 steps per maneuver.
+    seqs = np.array([[0, 1, 2], [3, 3, 0], [0, 2, 1], [1, 0, 3]])
+    got = np.asarray(uneven.pass_probability(seqs, OBSTACLES, num_times=61,
+                                             linearization=linearization))
+    want = np.array([_on_library_grid(tank, uneven, s, 61, linearization) for s in seqs])
+    assert np.all((want > 0.5) & (want < 0.999)), want  # the obstacles are in play
+    # The closed form is exact at any time; the extended propagation's partial steps to
+    # requested times differ from stepping the grid at second order in the step.
+    tol = 1e-9 if linearization == "reference" else 2e-3
+    np.testing.assert_allclose(got, want, atol=tol)
+    assert len(uneven._tables) == 1  # the step tables of n = 20, computed once
+    uneven.pass_probability(seqs[:2], OBSTACLES, num_times=61)
+    assert len(uneven._tables) == 1
+
+
+@pytest.mark.slow
+def test_pass_probability_equal_durations_is_the_plans_grid(tank):
+    # With equal durations the library's grid is linspace(0, T, num_times): the same as
+    # pass_probability's (which adds zero-length steps at the maneuver ends).
+    trims = np.array([[u, 0.0, r] for u in (0.2, 0.4) for r in (-0.25, 0.0, 0.25)])
+    library = uj.ManeuverLibrary(tank, trims, np.full(6, 5.0))
+    seqs = library.enumerate(3)
+    obstacles = [uj.Segment([3.0, 0.3], [3.0, 2.5]), OBSTACLES[1]]
+    got = np.asarray(library.pass_probability(seqs, obstacles))
+    want = np.asarray(uj.pass_probability(tank, library.plan(seqs), obstacles))
+    assert np.ptp(want) > 0.5
+    np.testing.assert_allclose(got, want, atol=1e-4)
+    # Chunks (the last padded) equal one call; batch axes are kept.
+    chunked = library.pass_probability(seqs.reshape(6, 36, 3), obstacles, chunk_size=50)
+    assert chunked.shape == (6, 36)
+    np.testing.assert_allclose(np.asarray(chunked).ravel(), got, rtol=1e-12)
+    # Derivatives with respect to an obstacle, against central differences.
+    near = seqs[np.flatnonzero((got > 0.2) & (got < 0.98))[:4]]
+    assert near.shape == (4, 3)
+
+    def total(y):
+        wall = uj.Segment(jnp.stack([3.0, y]), jnp.stack([3.0, 2.5]))
+        return jnp.sum(library.pass_probability(near, [wall, OBSTACLES[1]]))
+
+    fd = (total(0.3 + 1e-5) - total(0.3 - 1e-5)) / 2e-5
+    np.testing.assert_allclose(jax.grad(total)(0.3), fd, rtol=1e-5)
+    # float32 library.
+    tank32 = jax.tree.map(lambda y: jnp.asarray(y, jnp.float32), tank)
+    lib32 = uj.ManeuverLibrary(tank32, trims.astype(np.float32), np.full(6, 5.0, np.float32))
+    p32 = np.asarray(lib32.pass_probability(seqs[:20], obstacles))
+    assert p32.dtype == np.float32
+    np.testing.assert_allclose(p32, got[:20], atol=3e-3)
+
+
+def test_pass_probability_bad_input(library):
+    seqs = np.array([[0, 1]])
+    with pytest.raises(ValueError, match="estimator"):
+        library.pass_probability(seqs, OBSTACLES, estimator="nope")
+    with pytest.raises(ValueError, match="linearization"):
+        library.pass_probability(seqs, OBSTACLES, linearization="nope")
+    with pytest.raises(ValueError, match="num_times"):
+        library.pass_probability(seqs, OBSTACLES, num_times=2)
+    with pytest.raises(ValueError, match="chunk_size"):
+        library.pass_probability(seqs, OBSTACLES, chunk_size=0)
+    with pytest.raises(ValueError, match="initial_cov"):
+        library.pass_probability(seqs, OBSTACLES, initial_cov=np.eye(3))
+    with pytest.raises(ValueError, match=r"in \[0, 5\]"):
+        library.pass_probability(np.array([[0, 9]]), OBSTACLES)

@@ -265,6 +265,19 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
     ok = checks[0][0] & checks[1][0]
     mean0 = jnp.where(ok, mean0, jnp.nan)
     cov0 = jnp.where(ok, cov0, jnp.nan)
+    means, covs, deltas = scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0,
+                                      statistical)
+    return sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, deltas
+
+
+def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistical):
+    """The mean path, covariance and correction ``δ`` after every event of ``sched``
+    (after its jump, if any): (E, 6), (E, 21) packed, (E, 6). ``trims``, ``a0``, ``d``,
+    ``velocities`` are per maneuver (``sched.idx`` indexes them); ``sched.op_index``
+    indexes the operator tables ``sched.phi``, ``sched.q``, ``sched.g``, whose row
+    ``sched.idle`` is a step of zero length. Any schedule of this form serves: a plan's
+    (:func:`grid_schedule`) or a maneuver library's, built from operators computed once
+    per trim (:mod:`._library`)."""
 
     def one(carry, x):
         m, cov = carry
@@ -309,7 +322,7 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
     means = means.reshape((-1, 6))[:events]
     covs = covs.reshape((-1, covs.shape[-1]))[:events]
     deltas = deltas.reshape((-1, 6))[:events]
-    return sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, deltas
+    return means, covs, deltas
 
 
 def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarings,

@@ -22,8 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._batching import host_squarings
-from ._dynamics import error_dynamics, hurwitz
+from ._batching import host_squarings, with_progress
+from ._dynamics import dtype_of, error_dynamics, hurwitz
 from ._linalg import congruence, mv
 from ._moments import RESULTS, Moments, result_code
 from ._plan import Plan, arc, compose
@@ -71,6 +71,8 @@ class ManeuverLibrary:
         squarings = host_squarings(self.vehicle, vel, dur, dur[:, None])[0]
         ops = _trim_operators(self.vehicle, vel, dur, squarings)
         object.__setattr__(self, "_ops", ops)
+        object.__setattr__(self, "_squarings", squarings)
+        object.__setattr__(self, "_tables", {})  # pass_probability's, per (n, dtype)
         if self.vehicle.checks_trims and _checks.is_concrete(ops["held"]):
             bad = np.nonzero(~np.asarray(ops["held"]) | ~np.asarray(ops["stable"]))[0]
             if bad.size:
@@ -147,11 +149,77 @@ class ManeuverLibrary:
             return propagate(self.vehicle, self.plan(seq), times)
         return _compose_final(self._ops, self.velocities, seq)
 
-    def pass_probability(self, sequences, obstacles, **kwargs):
-        """:func:`pass_probability` of the plans that ``sequences`` stand for."""
-        from ._risk import pass_probability
+    def pass_probability(self, sequences, obstacles, *, estimator: str = "rice",
+                         num_times: int = 301, initial_mean=None, initial_cov=None,
+                         log_failure: bool = False, chunk_size: int = 4096,
+                         progress: bool | None = None, linearization: str = "mean"):
+        """P_pass of the plans that ``sequences`` (..., M) stand for, from operators
+        computed once per trim (:mod:`uncertainty_jax._library_risk`).
 
-        return pass_probability(self.vehicle, self.plan(sequences), obstacles, **kwargs)
+        The arguments are those of :func:`pass_probability`, with two differences:
+
+        - the grid: every maneuver is cut into ``n = ⌈(num_times − 1)/M⌉`` equal steps
+          (``T_l / n`` for trim ``l``), so there are ``M·n + 1`` grid times, evenly
+          spaced where the trims' durations are equal (then the grid of
+          :func:`pass_probability`), and the trapezoid rule on them. The step tables are
+          computed on the first call for each ``n`` and kept;
+        - ``initial_mean`` (6,) and ``initial_cov`` (6, 6) are shared by all sequences.
+
+        **Returns:** shape ``sequences.shape[:-1]``; NaN where the moments are invalid
+        or a trim cannot be held. Differentiable with respect to the obstacles.
+        """
+        from ._estimators import check_estimator
+        from ._extended import check_linearization
+        from ._library_risk import library_pass, step_tables, steps_per_maneuver
+        from ._obstacles import cast_obstacles, check_obstacles
+
+        seq = self._check(sequences)
+        obstacles = check_obstacles(obstacles)
+        check_estimator(estimator)
+        check_linearization(linearization)
+        if isinstance(num_times, bool) or not isinstance(num_times, (int, np.integer)) \
+                or num_times < 3:
+            raise ValueError(f"num_times must be an int >= 3, got {num_times!r}")
+        if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) \
+                or chunk_size < 1:
+            raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+        dtype = dtype_of(self.vehicle, self.velocities, self.durations)
+        velocities = self.velocities.astype(dtype)
+        mean0 = jnp.zeros((6,), dtype) if initial_mean is None else initial_mean
+        cov0 = jnp.zeros((6, 6), dtype) if initial_cov is None else initial_cov
+        mean0 = _checks.as_float_array(mean0, "initial_mean", (6,)).astype(dtype)
+        cov0 = _checks.as_float_array(cov0, "initial_cov", (6, 6)).astype(dtype)
+        _checks.check_finite(mean0, "initial_mean")
+        _checks.check_symmetric_psd(cov0, "initial_cov")
+        steps = steps_per_maneuver(num_times, seq.shape[-1])
+        key = (steps, jnp.dtype(dtype).name)
+        if key not in self._tables:
+            self._tables[key] = step_tables(
+                self.vehicle, velocities, self.durations.astype(dtype), steps=steps,
+                squarings=self._squarings, checks_trims=bool(self.vehicle.checks_trims))
+        tables = self._tables[key]
+        obstacles = cast_obstacles(obstacles, dtype)
+        batch = seq.shape[:-1]
+        flat = seq.reshape((-1, seq.shape[-1]))
+        size = flat.shape[0]
+        kwargs = dict(estimator=estimator, log_failure=bool(log_failure),
+                      linearization=linearization)
+        if size <= chunk_size or not _checks.is_concrete(flat):
+            out = library_pass(self.vehicle, tables, velocities, flat, mean0, cov0,
+                               obstacles, **kwargs)
+            return out.reshape(batch)
+        host = np.asarray(flat)
+        out = np.empty((size,), np.dtype(dtype))
+        count = -(-size // chunk_size)
+        show = count >= 8 if progress is None else bool(progress)
+        for c in with_progress(range(count), show, desc="pass_probability",
+                               unit="chunk"):
+            lo, hi = c * chunk_size, min((c + 1) * chunk_size, size)
+            take = np.minimum(np.arange(lo, lo + chunk_size), size - 1)  # pad: last row
+            res = library_pass(self.vehicle, tables, velocities, host[take], mean0,
+                               cov0, obstacles, **kwargs)
+            out[lo:hi] = np.asarray(res)[: hi - lo]
+        return jnp.asarray(out.reshape(batch))
 
 
 @functools.partial(jit, static_argnames="squarings")
