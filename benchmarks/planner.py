@@ -4,6 +4,11 @@ many unique plans in one call, and the chunked path for batches past memory.
 - Library: 20 random trims of the paper vehicle, all 20³ = 8000 sequences of 3
   maneuvers, final-time moments. ``ManeuverLibrary.propagate`` (compositions only)
   against ``propagate`` on the equivalent plans, in the same run.
+- Library risk: ``ManeuverLibrary.pass_probability`` (step tables computed once per
+  trim) against ``pass_probability`` on the equivalent plans, interleaved in one run:
+  the 9-trim library of the README (5 s each, all 9³ sequences; the same grid, so the
+  results agree to the discretisation's rounding) and the 20 random trims above
+  (durations 2-12 s, 1000 sampled sequences; the grids differ).
 - Risk: ``pass_probability`` of random unique 3-maneuver plans against a wall and a
   square, one call.
 - Chunked: the same for a large batch in chunks of 4096 plans, with its progress bar;
@@ -79,6 +84,8 @@ def main(argv=None):
           f"(method call {m_time * 1e3:.2f} ms) vs propagate {p_time * 1e3:.1f} ms: "
           f"{p_time / c_time:.0f}x; max rel diff {err:.1e}")
 
+    library_risk_rows = library_risk(uj, jax, vehicle, obstacles, library, args.quick)
+
     vel, dur = random_plans(np.random.default_rng(1), risk_n)
     risk_plans = uj.Plan(vel, dur)
     r_first, r_time = timed(lambda: uj.pass_probability(vehicle, risk_plans, obstacles,
@@ -89,9 +96,51 @@ def main(argv=None):
     row = chunked(uj, vehicle, obstacles, chunked_n, None)
     write_json(args.out, {
         "environment": environment(np.float64), "library": library_row,
+        "library_risk": library_risk_rows,
         "risk_one_call": {"plans": risk_n, "seconds": r_time, "first_call_seconds": r_first},
         "risk_chunked": row,
     })
+
+
+def library_risk(uj, jax, vehicle, obstacles, random_library, quick):
+    """``ManeuverLibrary.pass_probability`` against ``pass_probability`` on the same
+    sequences' plans: medians of interleaved calls after one warm-up call each."""
+    trims = np.array([[u, 0.0, r] for u in (0.2, 0.3, 0.4) for r in (-0.25, 0.0, 0.25)])
+    readme = uj.ManeuverLibrary(vehicle, trims, np.full(9, 5.0))
+    cases = [("readme", readme, readme.enumerate(2 if quick else 3)),
+             ("random", random_library,
+              np.asarray(random_library.sample(jax.random.key(5), 16 if quick else 1000, 3)))]
+    repeat = 1 if quick else 5
+    rows = {}
+    for name, lib, seqs in cases:
+        plans = lib.plan(seqs)
+        calls = {"library": lambda: lib.pass_probability(seqs, obstacles),
+                 "plans": lambda: uj.pass_probability(vehicle, plans, obstacles)}
+        first, runs, out = {}, {k: [] for k in calls}, {}
+        for key, fn in calls.items():
+            start = time.perf_counter()
+            out[key] = np.asarray(jax.block_until_ready(fn()))
+            first[key] = time.perf_counter() - start
+        for _ in range(repeat):
+            for key, fn in calls.items():
+                start = time.perf_counter()
+                jax.block_until_ready(fn())
+                runs[key].append(time.perf_counter() - start)
+        med = {k: float(np.median(v)) for k, v in runs.items()}
+        n = int(seqs.shape[0])
+        rows[name] = {"sequences": n, "library_us_per_plan": med["library"] / n * 1e6,
+                      "plans_us_per_plan": med["plans"] / n * 1e6,
+                      "speedup": med["plans"] / med["library"],
+                      "first_call_library_seconds": first["library"],
+                      "first_call_plans_seconds": first["plans"],
+                      "max_abs_diff": float(np.nanmax(np.abs(out["library"] - out["plans"]))),
+                      "finite": bool(np.all(np.isfinite(out["library"])))}
+        r = rows[name]
+        print(f"library risk ({name}, {n} sequences): library {r['library_us_per_plan']:.0f} "
+              f"µs/plan, plans {r['plans_us_per_plan']:.0f} µs/plan: {r['speedup']:.2f}x; "
+              f"max |diff| {r['max_abs_diff']:.1e}; first calls {first['library']:.1f} / "
+              f"{first['plans']:.1f} s")
+    return rows
 
 
 def chunked(uj, vehicle, obstacles, n, out_path):

@@ -156,6 +156,9 @@ def test_planner_benchmark_quick(tmp_path):
     data = _run_quick(tmp_path, "planner")
     assert data["library"]["max_rel_diff"] < 1e-9
     assert data["risk_chunked"]["finite"]
+    # Same grid (equal durations): the library's P_pass is the plans' to rounding.
+    assert data["library_risk"]["readme"]["max_abs_diff"] < 1e-3
+    assert all(row["finite"] and row["speedup"] > 0 for row in data["library_risk"].values())
 
 
 @pytest.mark.slow

@@ -168,21 +168,13 @@ class ManeuverLibrary:
         **Returns:** shape ``sequences.shape[:-1]``; NaN where the moments are invalid
         or a trim cannot be held. Differentiable with respect to the obstacles.
         """
-        from ._estimators import check_estimator
-        from ._extended import check_linearization
         from ._library_risk import library_pass, step_tables, steps_per_maneuver
-        from ._obstacles import cast_obstacles, check_obstacles
+        from ._obstacles import cast_obstacles
+        from ._risk import check_risk_arguments
 
         seq = self._check(sequences)
-        obstacles = check_obstacles(obstacles)
-        check_estimator(estimator)
-        check_linearization(linearization)
-        if isinstance(num_times, bool) or not isinstance(num_times, (int, np.integer)) \
-                or num_times < 3:
-            raise ValueError(f"num_times must be an int >= 3, got {num_times!r}")
-        if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) \
-                or chunk_size < 1:
-            raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+        obstacles = check_risk_arguments(obstacles, estimator, linearization, num_times,
+                                         chunk_size)
         dtype = dtype_of(self.vehicle, self.velocities, self.durations)
         velocities = self.velocities.astype(dtype)
         mean0 = jnp.zeros((6,), dtype) if initial_mean is None else initial_mean

@@ -36,7 +36,7 @@ from ._jit import jit
 from ._linalg import congruence, mv, unpack_sym
 from ._moments import RESULTS, result_code
 from ._plan import arc, compose, start_poses
-from ._risk import _risk_one
+from ._risk import risk_on_grid
 from ._transition import transition
 
 
@@ -136,7 +136,7 @@ def library_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, es
     def one(s):
         mean, cov, reference, nu_r, weights, result = sequence_moments(
             vehicle, tables, velocities, s, mean0, cov0, linearization)
-        risk = _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator,
+        risk = risk_on_grid(mean, cov, reference, nu_r, weights, obstacles, estimator,
                          log_failure, about_mean=linearization != "reference")
         return jnp.where(result == RESULTS.successful, risk, jnp.nan)
 

@@ -30,8 +30,8 @@ from ._model import check_vehicle, warn_trims
 from ._jit import jit
 
 
-def _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure,
-              about_mean=False):
+def risk_on_grid(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure,
+                 about_mean=False):
     """One plan's P_pass (or log(1 − P_pass)) from its moments on the time grid."""
     jitter = jnp.finfo(mean.dtype).eps ** 1.5
     m, p = position_moments(mean, cov, reference, nu_r, jitter, about_mean)
@@ -55,7 +55,7 @@ _BLOCK = 64  # plans per block of the forward pass (see _pass_rows)
 
 def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings, num_times,
               estimator, log_failure, linearization):
-    """One plan: the moments on the risk grid, then :func:`_risk_one`."""
+    """One plan: the moments on the risk grid, then :func:`risk_on_grid`."""
     times, nu_r, weights = _grid_inputs(velocities, durations, num_times)
     about_mean = linearization != "reference"
     if about_mean:
@@ -68,8 +68,8 @@ def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings,
                                 squarings, "uniform")
         mean, cov, reference, result = moments.mean, moments.cov, moments.reference, \
             moments.result
-    risk = _risk_one(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure,
-                     about_mean=about_mean)
+    risk = risk_on_grid(mean, cov, reference, nu_r, weights, obstacles, estimator,
+                        log_failure, about_mean=about_mean)
     return jnp.where(result == RESULTS.successful, risk, jnp.nan)
 
 
@@ -178,12 +178,8 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
     check_vehicle(vehicle, "pass_probability")
     if not isinstance(plan, Plan):
         raise TypeError(f"plan must be a uncertainty_jax.Plan, got {type(plan).__name__}")
-    obstacles = check_obstacles(obstacles)
-    check_estimator(estimator)
-    check_linearization(linearization)
-    if isinstance(num_times, bool) or not isinstance(num_times, (int, np.integer)) \
-            or num_times < 3:
-        raise ValueError(f"num_times must be an int >= 3, got {num_times!r}")
+    obstacles = check_risk_arguments(obstacles, estimator, linearization, num_times,
+                                     chunk_size)
     dtype = dtype_of(vehicle, plan.velocities, plan.durations,
                      *[leaf for ob in obstacles for leaf in jax.tree.leaves(ob)])
     mean0 = jnp.zeros((6,), dtype) if initial_mean is None else initial_mean
@@ -211,9 +207,6 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
                   estimator=estimator, log_failure=bool(log_failure),
                   linearization=linearization)
     size = int(np.prod(batch, dtype=np.int64))
-    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) \
-            or chunk_size < 1:
-        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
     leaves = (plan.velocities, plan.durations, mean0, cov0) + tuple(jax.tree.leaves(vehicle))
     if size <= chunk_size or not _checks.is_concrete(*leaves):
         out = pass_batched(vehicle, plan.velocities, plan.durations, mean0, cov0,
@@ -223,6 +216,21 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
                             progress, kwargs)
     warn_trims(vehicle, plan, lambda: ~jnp.isfinite(out), "pass_probability")
     return out
+
+
+def check_risk_arguments(obstacles, estimator, linearization, num_times, chunk_size):
+    """The checks of :func:`pass_probability`'s options (``ValueError`` naming the
+    argument); returns the checked obstacles."""
+    obstacles = check_obstacles(obstacles)
+    check_estimator(estimator)
+    check_linearization(linearization)
+    if isinstance(num_times, bool) or not isinstance(num_times, (int, np.integer)) \
+            or num_times < 3:
+        raise ValueError(f"num_times must be an int >= 3, got {num_times!r}")
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) \
+            or chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    return obstacles
 
 
 def _pass_chunked(vehicle, plan, mean0, cov0, obstacles, batch, chunk, progress, kwargs):
@@ -284,5 +292,5 @@ def pass_probability_from_moments(moments, plan: Plan, obstacles, *, estimator="
                          about_mean=linearization != "reference")
 
 
-_risk_one_jit = jit(_risk_one, static_argnames=("estimator", "log_failure",
+_risk_one_jit = jit(risk_on_grid, static_argnames=("estimator", "log_failure",
                                                 "about_mean"))
