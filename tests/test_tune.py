@@ -1,6 +1,8 @@
 """tune_plan / tune_plans: a converged local optimum, constraints re-checked with the
 public functions, and every start of a batch tuned; bad and infeasible input."""
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -231,6 +233,36 @@ def test_lockstep_sends_the_stragglers_row_by_row():
     assert len(batch.calls) == 11 and len(single) == 4
     assert all(b == 3 and z.shape == (1, 2) for b, z in single)
 
+
+def test_lockstep_maps_the_stragglers_over_a_thread_pool():
+    from concurrent.futures import ThreadPoolExecutor
+
+    from uncertainty_jax._tune import _Lockstep
+
+    count, mapped, threads = 4, [], set()
+
+    def one(z, b):
+        threads.add(threading.current_thread().name)
+        return 2.0 * z, z.sum(-1)
+
+    def solve(b, evaluate):
+        return [evaluate(np.array([b, k], float)) for k in range(3 + 2 * (b >= 2) * 4)]
+
+    with ThreadPoolExecutor(2, thread_name_prefix="pool") as pool:
+        def map_fn(fn, items):
+            items = list(items)
+            mapped.append(len(items))
+            return pool.map(fn, items)
+
+        results = _Lockstep(_Recorder(), count, _NoBar(), one, tail=2,
+                            map_fn=map_fn).run(solve)
+    for b, answers in enumerate(results):
+        for k, (twice, total) in enumerate(answers):
+            np.testing.assert_array_equal(twice, [2 * b, 2 * k])
+            assert total == b + k
+    # Starts 2 and 3 outlive the others by 8 requests: 8 rounds of 2 rows, each mapped.
+    assert mapped == [2] * 8
+    assert threads and all(name.startswith("pool") for name in threads)
 
 def test_lockstep_prunes_to_the_best_scores():
     """Successive halving: after the rounds of the schedule only the starts of least

@@ -7,7 +7,9 @@ sequence ``(l₁, …, l_M)`` then costs only the compositions (44)-(45):
 
     ē₀ ← Φ_l ē₀ + g_l − Δν_r,      Σ₀ ← Φ_l Σ₀ Φ_lᵀ + Q_l,
 
-with no matrix exponential per plan.
+with no matrix exponential per plan. Its P_pass (:meth:`ManeuverLibrary.pass_probability`)
+steps every maneuver in equal sub-steps whose operators are likewise computed once per
+trim (:mod:`._library_risk`).
 """
 
 from __future__ import annotations
@@ -24,10 +26,13 @@ import numpy as np
 from . import _checks
 from ._batching import host_squarings, with_progress
 from ._dynamics import dtype_of, error_dynamics, hurwitz
+from ._library_risk import library_pass, step_tables, steps_per_maneuver
 from ._linalg import congruence, mv
 from ._moments import RESULTS, Moments, result_code
+from ._obstacles import cast_obstacles
 from ._plan import Plan, arc, compose
 from ._propagate import propagate
+from ._risk import check_risk_arguments
 from ._transition import transition
 from ._model import check_vehicle
 from ._jit import jit
@@ -168,10 +173,6 @@ class ManeuverLibrary:
         **Returns:** shape ``sequences.shape[:-1]``; NaN where the moments are invalid
         or a trim cannot be held. Differentiable with respect to the obstacles.
         """
-        from ._library_risk import library_pass, step_tables, steps_per_maneuver
-        from ._obstacles import cast_obstacles
-        from ._risk import check_risk_arguments
-
         seq = self._check(sequences)
         obstacles = check_risk_arguments(obstacles, estimator, linearization, num_times,
                                          chunk_size)

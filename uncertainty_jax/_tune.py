@@ -31,7 +31,9 @@ then the best two, of the starts go on.
 from __future__ import annotations
 
 import functools
+import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -55,6 +57,8 @@ KKT_TOLERANCE = 1e-4
 #: Rows of the largest batched program: a round's requests beyond it go through it in
 #: chunks, so every batch of this many starts or more shares one compiled program.
 MAX_ROWS = 8
+#: Threads that evaluate a round's chunks of rows (and its stragglers) at once: the cores.
+WORKERS = os.cpu_count() or 1
 #: Successive halving (``prune``): by default for batches of at least this many starts;
 #: after PRUNE_ROUNDS[i] rounds only the best PRUNE_KEEP[i] of the starts (a fraction
 #: below 1 of the batch, or a number) go on, ranked by their best point's total time
@@ -302,14 +306,21 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
                         **consts, **static)
         return [np.asarray(v, np.float64) for v in out]
 
+    compiled = []  # the batched program has run once (so threads will not compile it)
+
+    def evaluate_chunk(zz, idx):
+        n = idx.shape[0]
+        out = run_program(np.concatenate([zz, np.repeat(zz[:1], rows - n, 0)]),
+                          np.concatenate([idx, np.repeat(idx[:1], rows - n)]))
+        compiled.append(True)
+        return [v[:n] for v in out]
+
     def evaluate_rows(z, starts):
-        parts = []
-        for i in range(0, len(starts), rows):
-            idx, zz = starts[i:i + rows], z[i:i + rows]
-            n = idx.shape[0]
-            out = run_program(np.concatenate([zz, np.repeat(zz[:1], rows - n, 0)]),
-                              np.concatenate([idx, np.repeat(idx[:1], rows - n)]))
-            parts.append([v[:n] for v in out])
+        # A round's chunks run on the worker threads, one per core (XLA:CPU runs each
+        # of these small programs on one core).
+        chunks = [(z[i:i + rows], starts[i:i + rows]) for i in range(0, len(starts), rows)]
+        parts = list((pool.map if compiled and len(chunks) > 1 else map)(
+            lambda c: evaluate_chunk(*c), chunks))
         return tuple(np.concatenate(vs) for vs in zip(*parts))
 
     def evaluate_one(z, b):
@@ -331,8 +342,11 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     shape_key = _shape_key(consts, static, m)
     tail = max(1, rows // 4) if rows >= 4 and shape_key in _ONE_ROW_COMPILED else 0
     show = count >= 8 if progress is None else bool(progress)
-    with progress_bar(count, show, desc="tune_plans", unit="start") as bar:
-        lockstep = _Lockstep(evaluate_rows, count, bar, evaluate_one, tail, schedule, score)
+    with progress_bar(count, show, desc="tune_plans", unit="start") as bar, \
+            ThreadPoolExecutor(max_workers=WORKERS, thread_name_prefix="tune_plans-eval") \
+            as pool:
+        lockstep = _Lockstep(evaluate_rows, count, bar, evaluate_one, tail, schedule, score,
+                             map_fn=pool.map)
         results = lockstep.run(
             lambda b, evaluate: _solve(minimize, evaluate, z0[b], steps, lo, hi, sway[b],
                                        goal, float(goal_tolerance), float(min_pass),
@@ -372,7 +386,8 @@ class _Lockstep:
     ``starts`` (n,) in increasing order, returning a tuple of arrays with leading axis n.
     Each start sees the values the program gives its row, which do not depend on the
     other rows' points. Once at most ``tail`` starts are left, their rows go one by one
-    through ``evaluate_one(z, b)`` (the one-row program), so that a start that needs many
+    through ``evaluate_one(z, b)`` (the one-row program), mapped with ``map_fn`` (a
+    thread pool's ``map`` runs them on several cores), so that a start that needs many
     more iterations than the others does not keep the whole batch running; its values
     then differ from the batch's by rounding, and when that happens depends on when the
     others finish.
@@ -388,8 +403,9 @@ class _Lockstep:
     """
 
     def __init__(self, evaluate_rows, count, bar, evaluate_one=None, tail=0, prune=(),
-                 score=None):
+                 score=None, map_fn=map):
         self._evaluate_rows = evaluate_rows
+        self._map = map_fn
         self._evaluate_one = evaluate_one
         self._tail = tail
         self._prune = sorted(prune)
@@ -459,8 +475,9 @@ class _Lockstep:
                 z = np.stack([asked[b] for b in starts])
                 if self._evaluate_one is not None and len(asked) <= self._tail:
                     # A few stragglers: one row each costs less than the whole batch.
-                    answers = {b: tuple(v[0] for v in self._evaluate_one(z[i:i + 1], b))
-                               for i, b in enumerate(starts)}
+                    outs = self._map(lambda i: self._evaluate_one(z[i:i + 1], starts[i]),
+                                     range(len(starts)))
+                    answers = {b: tuple(v[0] for v in out) for b, out in zip(starts, outs)}
                 else:
                     out = self._evaluate_rows(z, starts)
                     answers = {b: tuple(v[i] for v in out) for i, b in enumerate(starts)}
