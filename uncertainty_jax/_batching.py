@@ -131,6 +131,21 @@ def steps_for(plan, num_steps, longest_step):
     return int(num_steps)
 
 
+def in_chunks(size, chunk, progress, evaluate, dtype):
+    """``evaluate(take)`` over the rows ``[0, size)`` in chunks of ``chunk`` indices
+    ``take`` (the last chunk padded with the last row, so that one compiled program
+    serves all), gathered on the host into a (size,) array of ``dtype``; a tqdm bar when
+    ``progress`` (by default for 8 chunks or more)."""
+    count = -(-size // chunk)
+    out = np.empty((size,), np.dtype(dtype))
+    show = count >= 8 if progress is None else bool(progress)
+    for c in with_progress(range(count), show, desc="pass_probability", unit="chunk"):
+        lo, hi = c * chunk, min((c + 1) * chunk, size)
+        take = np.minimum(np.arange(lo, lo + chunk), size - 1)
+        out[lo:hi] = np.asarray(evaluate(take))[: hi - lo]
+    return out
+
+
 def with_progress(items, show, **kwargs):
     """``items`` with a tqdm bar over the host loop when ``show``. tqdm is imported only
     then: in a notebook without ipywidgets its import alone prints a warning."""

@@ -277,7 +277,7 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
     indexes the operator tables ``sched.phi``, ``sched.q``, ``sched.g``, whose row
     ``sched.idle`` is a step of zero length. Any schedule of this form serves: a plan's
     (:func:`grid_schedule`) or a maneuver library's, built from operators computed once
-    per trim (:mod:`._library`)."""
+    per trim (:mod:`._library_risk`)."""
 
     def one(carry, x):
         m, cov = carry

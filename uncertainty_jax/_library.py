@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._batching import host_squarings, with_progress
+from ._batching import host_squarings, in_chunks
 from ._dynamics import dtype_of, error_dynamics, hurwitz
 from ._library_risk import library_pass, step_tables, steps_per_maneuver
 from ._linalg import congruence, mv
@@ -77,7 +77,7 @@ class ManeuverLibrary:
         ops = _trim_operators(self.vehicle, vel, dur, squarings)
         object.__setattr__(self, "_ops", ops)
         object.__setattr__(self, "_squarings", squarings)
-        object.__setattr__(self, "_tables", {})  # pass_probability's, per (n, dtype)
+        object.__setattr__(self, "_tables", {})  # pass_probability's, per n
         if self.vehicle.checks_trims and _checks.is_concrete(ops["held"]):
             bad = np.nonzero(~np.asarray(ops["held"]) | ~np.asarray(ops["stable"]))[0]
             if bad.size:
@@ -185,12 +185,11 @@ class ManeuverLibrary:
         _checks.check_finite(mean0, "initial_mean")
         _checks.check_symmetric_psd(cov0, "initial_cov")
         steps = steps_per_maneuver(num_times, seq.shape[-1])
-        key = (steps, jnp.dtype(dtype).name)
-        if key not in self._tables:
-            self._tables[key] = step_tables(
+        if steps not in self._tables:
+            self._tables[steps] = step_tables(
                 self.vehicle, velocities, self.durations.astype(dtype), steps=steps,
                 squarings=self._squarings, checks_trims=bool(self.vehicle.checks_trims))
-        tables = self._tables[key]
+        tables = self._tables[steps]
         obstacles = cast_obstacles(obstacles, dtype)
         batch = seq.shape[:-1]
         flat = seq.reshape((-1, seq.shape[-1]))
@@ -202,16 +201,9 @@ class ManeuverLibrary:
                                obstacles, **kwargs)
             return out.reshape(batch)
         host = np.asarray(flat)
-        out = np.empty((size,), np.dtype(dtype))
-        count = -(-size // chunk_size)
-        show = count >= 8 if progress is None else bool(progress)
-        for c in with_progress(range(count), show, desc="pass_probability",
-                               unit="chunk"):
-            lo, hi = c * chunk_size, min((c + 1) * chunk_size, size)
-            take = np.minimum(np.arange(lo, lo + chunk_size), size - 1)  # pad: last row
-            res = library_pass(self.vehicle, tables, velocities, host[take], mean0,
-                               cov0, obstacles, **kwargs)
-            out[lo:hi] = np.asarray(res)[: hi - lo]
+        out = in_chunks(size, chunk_size, progress, lambda take: library_pass(
+            self.vehicle, tables, velocities, host[take], mean0, cov0, obstacles, **kwargs),
+            dtype)
         return jnp.asarray(out.reshape(batch))
 
 

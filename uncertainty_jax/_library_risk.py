@@ -137,7 +137,7 @@ def library_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, es
         mean, cov, reference, nu_r, weights, result = sequence_moments(
             vehicle, tables, velocities, s, mean0, cov0, linearization)
         risk = risk_on_grid(mean, cov, reference, nu_r, weights, obstacles, estimator,
-                         log_failure, about_mean=linearization != "reference")
+                            log_failure, about_mean=linearization != "reference")
         return jnp.where(result == RESULTS.successful, risk, jnp.nan)
 
     size = seq.shape[0]
@@ -151,4 +151,3 @@ def library_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, es
 def steps_per_maneuver(num_times, num_maneuvers) -> int:
     """``n = ⌈(num_times − 1)/M⌉``: at least ``num_times`` grid times in all."""
     return int(-(-(int(num_times) - 1) // int(num_maneuvers)))
-

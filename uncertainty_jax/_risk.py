@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._batching import flat_inputs, grid_squarings, vmap_rows, with_progress
+from ._batching import flat_inputs, grid_squarings, in_chunks, vmap_rows
 from ._crossings import position_moments
 from ._estimators import ESTIMATORS, check_estimator
 from ._extended import check_linearization, grid_moments
@@ -249,17 +249,13 @@ def _pass_chunked(vehicle, plan, mean0, cov0, obstacles, batch, chunk, progress,
     if vehicle_batched:
         vleaves, vdef = jax.tree.flatten(vehicle)
         vparts = [flat(x, x.shape[core:]) for x in vleaves]
-    count = -(-size // chunk)
-    out = np.empty((size,), np.dtype(kwargs["dtype"]))
-    show = count >= 8 if progress is None else bool(progress)
-    for c in with_progress(range(count), show, desc="pass_probability", unit="chunk"):
-        lo, hi = c * chunk, min((c + 1) * chunk, size)
-        take = np.minimum(np.arange(lo, lo + chunk), size - 1)  # pad with the last plan
+    def evaluate(take):
         veh = jax.tree.unflatten(vdef, [x[take] for x in vparts]) if vehicle_batched \
             else vehicle
-        res = pass_batched(veh, *(p[take] for p in parts), obstacles, batch=(chunk,),
+        return pass_batched(veh, *(p[take] for p in parts), obstacles, batch=(chunk,),
                             **kwargs)
-        out[lo:hi] = np.asarray(res)[: hi - lo]
+
+    out = in_chunks(size, chunk, progress, evaluate, kwargs["dtype"])
     return jnp.asarray(out.reshape(batch))
 
 

@@ -306,20 +306,20 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
                         **consts, **static)
         return [np.asarray(v, np.float64) for v in out]
 
-    compiled = []  # the batched program has run once (so threads will not compile it)
+    compiled = [False]  # the batched program has run (so threads will not compile it)
 
     def evaluate_chunk(zz, idx):
         n = idx.shape[0]
         out = run_program(np.concatenate([zz, np.repeat(zz[:1], rows - n, 0)]),
                           np.concatenate([idx, np.repeat(idx[:1], rows - n)]))
-        compiled.append(True)
+        compiled[0] = True
         return [v[:n] for v in out]
 
     def evaluate_rows(z, starts):
         # A round's chunks run on the worker threads, one per core (XLA:CPU runs each
         # of these small programs on one core).
         chunks = [(z[i:i + rows], starts[i:i + rows]) for i in range(0, len(starts), rows)]
-        parts = list((pool.map if compiled and len(chunks) > 1 else map)(
+        parts = list((pool.map if compiled[0] and len(chunks) > 1 else map)(
             lambda c: evaluate_chunk(*c), chunks))
         return tuple(np.concatenate(vs) for vs in zip(*parts))
 
