@@ -83,6 +83,30 @@ def test_a_start_through_an_obstacle_is_steered_out(tank):
 
 
 @pytest.mark.slow
+def test_an_infeasible_start_is_restored_before_it_is_tuned(tank, paper):
+    """The paper plan past a wall and a triangle inside its turn (the tuning benchmark's
+    two-obstacle scenario): the start is infeasible (P_pass 0.857 against 0.9). Tuned
+    from it by SLSQP alone, the first steps crossed the whole box and the result was a
+    loop at full yaw rate (24.65 s, 2.76x the optimum, or 51.57 s). Restored first, it
+    reaches the benchmark's best time for this problem (8.9425 s, trust-constr
+    multi-start and 7 starts of tune_plans) within 2 %, converged, and its constraints
+    hold when re-checked with the public functions."""
+    tri = uj.Polygon([[3.55, 0.9], [4.12, 1.2], [3.55, 1.5]])
+    assert 0.8 < float(uj.pass_probability(tank, paper, [WALL, tri], num_times=151)) < 0.9
+    tuned, info = uj.tune_plan(tank, paper, [WALL, tri], GOAL, 0.2, 0.9)
+    assert info["feasible"] and info["converged"], info["message"]
+    assert info["objective"] <= 1.02 * 8.9425
+    assert float(uj.pass_probability(tank, tuned, [WALL, tri], num_times=151)) >= 0.9 - 1e-3
+    assert np.linalg.norm(_end(tank, tuned)[:2] - GOAL) <= 0.2 * (1 + 1e-3)
+    # The restoration's iterates come first in the history: P_pass rises to feasible
+    # within them, and the goal, met at the start, stays close (no jump across the box).
+    p_hist = np.asarray(info["history"]["p_pass"])
+    first = int(np.argmax(p_hist >= 0.9))
+    assert 0 < first <= 10
+    assert np.max(np.asarray(info["history"]["goal_distance"][:first + 1])) < 0.5
+
+
+@pytest.mark.slow
 def test_many_starts_in_one_call_and_an_infeasible_goal(tank, paper):
     vel = np.asarray(paper.velocities)
     starts = uj.Plan(np.stack([vel, vel * np.array([1.1, 1.0, 0.9])]),

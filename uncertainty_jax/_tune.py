@@ -16,7 +16,12 @@ near ``P_pass = 1`` and ``−log P_pass`` near 0, where ``log(1 − P_pass)`` is
 start whose mean path runs through an obstacle is still steered out. The constraints
 and their Jacobians come from one jitted program (reverse mode through the risk, forward mode through the
 closed-form end pose), vmapped over the starts; scipy's SLSQP (Kraft's sequential least
-squares QP) solves the problem on the host from each start.
+squares QP) solves the problem on the host from each start, on the objective scaled by
+``OBJECTIVE_SCALE`` (its Hessian estimate starts at I, so that its first step spans a
+tenth of the box, not all of it). An infeasible start is first restored: L-BFGS-B on
+its squared violation ``Σ max(c + margin, 0)²`` until feasible (or ``RESTORATION_STEPS``),
+whose line search only lets the violation fall, so the start is moved to the nearest
+feasible region instead of being thrown across the box.
 
 The starts run in lockstep: each start's SLSQP runs in its own host thread, and its
 requests for the constraints at a new point wait until every start still running has
@@ -67,6 +72,15 @@ PRUNE_MIN_STARTS = 8
 PRUNE_ROUNDS = (10, 20)
 PRUNE_KEEP = (0.25, 2)
 PRUNE_PENALTY = 1.0
+#: SLSQP minimises OBJECTIVE_SCALE · T/T₀: its Hessian estimate starts at I, so its first
+#: step is the scaled gradient (a tenth of the box in the durations, not all of it).
+OBJECTIVE_SCALE = 0.1
+#: An infeasible start is first restored (:func:`_solve`): L-BFGS-B on the squared
+#: violation Σ max(c + RESTORATION_MARGIN, 0)², at most RESTORATION_STEPS iterations,
+#: counted within ``steps``; the margin (in the constraints' scaled units) ends it
+#: strictly inside.
+RESTORATION_STEPS = 50
+RESTORATION_MARGIN = 0.05
 #: P_pass below this counts as this in the risk constraint's logit (finite gradients).
 LOGIT_FLOOR = 1e-12
 
@@ -553,12 +567,38 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
                     feasible=bool(ok), violation=0.0 if ok else violation)
 
     record(z0)
+    constraints = [{"type": "ineq", "fun": lambda z: -evaluate(z)[2],
+                    "jac": lambda z: -evaluate(z)[3]}]
+    bounds = [(0.0, 1.0)] * n
     try:
-        res = minimize(lambda z: float(evaluate(z)[0]), z0, jac=lambda z: evaluate(z)[1],
-                       bounds=[(0.0, 1.0)] * n, method="SLSQP", callback=record,
-                       constraints=[{"type": "ineq", "fun": lambda z: -evaluate(z)[2],
-                                     "jac": lambda z: -evaluate(z)[3]}],
-                       options={"maxiter": int(steps), "ftol": 1e-10})
+        start, used = z0, 0
+        if not judge(*seen[0])["feasible"] and steps > 1:
+            # Restoration: an infeasible start first goes downhill on its squared
+            # violation, Σ max(c + margin, 0)², by L-BFGS-B (a line search on every
+            # step, so the violation only falls). SLSQP from the start itself, or on
+            # min ‖z − z0‖² subject to the constraints, took steps across the whole box
+            # (the linearised risk asks for a large change) and ended in far worse
+            # basins: loops of 16-20 s at full yaw rate (benchmarks/README.md).
+            def violation(z):
+                _, _, c, jac, _, _ = evaluate(z)
+                over = np.maximum(c + RESTORATION_MARGIN, 0.0)
+                return float(over @ over), 2.0 * (jac.T @ over)
+
+            pre = minimize(violation, z0, jac=True, bounds=bounds, method="L-BFGS-B",
+                           callback=record,
+                           options={"maxiter": min(RESTORATION_STEPS, steps - 1),
+                                    "gtol": 1e-12, "ftol": 1e-14})
+            start, used = np.clip(np.asarray(pre.x, np.float64), 0.0, 1.0), int(pre.nit)
+        # The objective enters SLSQP scaled by OBJECTIVE_SCALE: its Hessian estimate
+        # starts at I, so its first step is the scaled gradient, a tenth of the box
+        # rather than all of it (module docstring).
+        scale = OBJECTIVE_SCALE
+        res = minimize(lambda z: scale * float(evaluate(z)[0]), start,
+                       jac=lambda z: scale * evaluate(z)[1], bounds=bounds,
+                       method="SLSQP", callback=record, constraints=constraints,
+                       options={"maxiter": max(int(steps) - used, 1),
+                                "ftol": 1e-10 * scale})
+        res.nit += used
         final = np.clip(np.asarray(res.x, np.float64), 0.0, 1.0)
         record(final)
     except _Pruned:
