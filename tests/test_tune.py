@@ -192,6 +192,31 @@ def test_bad_input(tank, paper):
                      [1.0, 4.0], 0.2, 0.9)
 
 
+def test_kkt_residual_over_the_gradients_near_a_kink():
+    """minimise −z₁ subject to |z₀ − ½| + z₁ − ½ <= 0 (a kink at the optimum (½, ½)):
+    no single gradient of the constraint balances the objective's there, the two sides'
+    gradients do (the ε-subdifferential's); a point that is not stationary stays so
+    whatever gradients are offered."""
+    from uncertainty_jax._tune import KKT_TOLERANCE, _kkt_residual
+
+    def evaluate(z):
+        c = abs(z[0] - 0.5) + z[1] - 0.5
+        jac = np.array([[1.0 if z[0] >= 0.5 else -1.0, 1.0]])
+        return -z[1], np.array([0.0, -1.0]), np.array([c]), jac, 0.0, np.zeros(3)
+
+    opt = np.array([0.5, 0.5])
+    left = np.array([[-1.0, 1.0]])  # the gradient just left of the kink
+    assert _kkt_residual(evaluate, opt) == pytest.approx(0.5)
+    assert _kkt_residual(evaluate, opt, [left]) < 1e-12 < KKT_TOLERANCE
+    # On the constraint off the kink, its one gradient there does not balance (the
+    # tuner offers only gradients within KKT_RADIUS, none from across a kink here).
+    edge = np.array([0.7, 0.3])
+    assert _kkt_residual(evaluate, edge) == pytest.approx(0.5)
+    # Inactive constraint: the objective's gradient alone, whatever is offered.
+    inside = np.array([0.5, 0.4])
+    assert _kkt_residual(evaluate, inside, [left]) == pytest.approx(0.6)
+
+
 class _Recorder:
     """A fake batched program: answers every row with ``(2 z, Σ z)`` and records the
     starts and points of each batched call."""

@@ -59,6 +59,9 @@ FEASIBILITY_SLACK = 1e-3
 #: A feasible result is reported converged (a local optimum) when the projected gradient
 #: of the Lagrangian (in the normalised variables, objective T/T₀) is below this.
 KKT_TOLERANCE = 1e-4
+#: ... measured over the gradients at the iterates within this distance (∞-norm, in the
+#: normalised variables) of the result (:func:`_kkt_residual`: kinks of P_pass).
+KKT_RADIUS = 1e-4
 #: Rows of the largest batched program: a round's requests beyond it go through it in
 #: chunks, so every batch of this many starts or more shares one compiled program.
 MAX_ROWS = 8
@@ -545,10 +548,12 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
     feasible iterate, else the least-violating one."""
     n = z0.size
     seen = []  # (z, constraints, log_fail, end pose) of every iterate, from the program
+    jacobians = []  # the constraints' Jacobian at each of them
 
     def record(z):
-        _, _, c, _, lf, end = evaluate(z)
+        _, _, c, jac, lf, end = evaluate(z)
         seen.append((np.array(z, np.float64), c.copy(), float(lf), end.copy()))
+        jacobians.append(jac.copy())
 
     def judge(z, c, lf, end):
         x = lo + (hi - lo) * z.reshape(-1, 3)
@@ -623,7 +628,9 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
     if not out["feasible"]:
         out, z_out = best_iterate(), None
     try:
-        out["kkt_residual"] = _kkt_residual(evaluate, z_out) if z_out is not None \
+        near = [j for it, j in zip(seen, jacobians)
+                if np.max(np.abs(it[0] - z_out)) <= KKT_RADIUS] if z_out is not None else []
+        out["kkt_residual"] = _kkt_residual(evaluate, z_out, near) if z_out is not None \
             else np.inf
     except _Pruned:  # pruned after SLSQP had stopped: its result, not judged
         out["kkt_residual"] = np.inf
@@ -638,18 +645,26 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
     return out
 
 
-def _kkt_residual(evaluate, z, active=1e-3, edge=1e-9):
+def _kkt_residual(evaluate, z, nearby=(), active=1e-3, edge=1e-9):
     """The projected gradient of the Lagrangian at ``z``, ``‖z − Π(z − ∇L)‖∞``, with
     non-negative multipliers of the (nearly) active constraints fitted by NNLS on the
-    coordinates off their bounds."""
+    coordinates off their bounds.
+
+    ``nearby``: the constraints' Jacobians at iterates within ``KKT_RADIUS`` of ``z``.
+    Each active constraint's multiplier then spreads over its gradients there too, so
+    the stationarity measured is that of the ε-subdifferential (the convex hull of the
+    gradients within ε; J. V. Burke, A. S. Lewis & M. L. Overton, *A robust gradient
+    sampling algorithm for nonsmooth, nonconvex optimization*, SIAM J. Optim. 2005): P_pass
+    has kinks where the nearest edge of a polygon changes (a circle's 32 sides), and an
+    optimum on one has no single gradient that balances."""
     from scipy.optimize import nnls
 
     _, g_f, c, jac, _, _ = evaluate(z)
     act = c >= -active
     free = (z > edge) & (z < 1.0 - edge)
-    lam = np.zeros_like(c)
+    grad = g_f.copy()
     if act.any() and free.any():
-        lam_act, _ = nnls(jac[act][:, free].T, -g_f[free])
-        lam[act] = lam_act
-    grad = g_f + jac.T @ lam
+        cols = np.concatenate([jac[act]] + [j[act] for j in nearby])  # (K, n)
+        lam, _ = nnls(cols[:, free].T, -g_f[free])
+        grad = g_f + cols.T @ lam
     return float(np.max(np.abs(z - np.clip(z - grad, 0.0, 1.0))))
