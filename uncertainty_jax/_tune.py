@@ -27,10 +27,10 @@ The starts run in lockstep: each start's SLSQP runs in its own host thread, and 
 requests for the constraints at a new point wait until every start still running has
 asked (or finished); one batched call of the program then answers them all. So ``B``
 starts cost one compiled program and as many batched calls as the longest start asks
-for points, not ``B`` times the calls of one start. On a CPU a row of the batch costs
-about a third of a single start's call, so a large batch is made affordable by
-successive halving instead (``prune``): after 10 and 20 rounds only the best quarter,
-then the best two, of the starts go on.
+for points, not ``B`` times the calls of one start. On this 2-core CPU a row of the
+8-row batch costs most of a single start's call (16 against 19 ms), so a large batch is
+made affordable by successive halving instead (``prune``): after 6 and 12 rounds only
+the best quarter, then the best two, of the starts go on.
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ WORKERS = os.cpu_count() or 1
 #: below 1 of the batch, or a number) go on, ranked by their best point's total time
 #: plus PRUNE_PENALTY mean start times per unit of scaled constraint violation.
 PRUNE_MIN_STARTS = 8
-PRUNE_ROUNDS = (10, 20)
+PRUNE_ROUNDS = (6, 12)
 PRUNE_KEEP = (0.25, 2)
 PRUNE_PENALTY = 1.0
 #: SLSQP minimises OBJECTIVE_SCALE · T/T₀: its Hessian estimate starts at I, so its first
@@ -202,11 +202,11 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
 
     **Pruning** (successive halving: K. Jamieson & A. Talwalkar, *Non-stochastic best arm
     identification and hyperparameter optimization*, AISTATS 2016). After
-    ``PRUNE_ROUNDS`` rounds (10 and 20), only the best quarter of the starts, then the
+    ``PRUNE_ROUNDS`` rounds (6 and 12), only the best quarter of the starts, then the
     best two, go on, ranked by the best point each has been answered: its total time plus
     ``PRUNE_PENALTY`` mean start times per unit of scaled constraint violation. A pruned
     start returns its best iterate so far, with ``pruned = True`` and ``converged =
-    False``. The best start may be among the pruned ones if its first 10 rounds ranked
+    False``. The best start may be among the pruned ones if its first 6 rounds ranked
     it low; ``prune=False`` runs every start to its own end.
 
     **Arguments:**
