@@ -19,9 +19,10 @@ closed-form end pose), vmapped over the starts; scipy's SLSQP (Kraft's sequentia
 squares QP) solves the problem on the host from each start, on the objective scaled by
 ``OBJECTIVE_SCALE`` (its Hessian estimate starts at I, so that its first step spans a
 tenth of the box, not all of it). An infeasible start is first restored: L-BFGS-B on
-its squared violation ``Σ max(c + margin, 0)²`` until feasible (or ``RESTORATION_STEPS``),
-whose line search only lets the violation fall, so the start is moved to the nearest
-feasible region instead of being thrown across the box.
+its squared violation ``Σ max(c + margin, 0)²`` until that is zero, a margin inside the
+constraints (or for at most ``RESTORATION_STEPS``); its line search only lets the
+violation fall, so the start is moved into the feasible region by descent instead of
+being thrown across the box.
 
 The starts run in lockstep: each start's SLSQP runs in its own host thread, and its
 requests for the constraints at a new point wait until every start still running has
@@ -220,7 +221,8 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
       ``heading_tolerance`` (radians, in (0, π)).
     - ``speed_bounds``, ``yaw_rate_bounds``, ``duration_bounds``: ``(low, high)``; they
       hold exactly for every returned plan (durations > 0).
-    - ``steps``: at most this many SLSQP iterations per start; ``num_times``: the risk's
+    - ``steps``: at most this many iterations per start (an infeasible start's
+      restoration, then SLSQP's; module docstring); ``num_times``: the risk's
       time grid; ``prune``: successive halving of the starts (above; default: for
       ``PRUNE_MIN_STARTS`` = 8 starts or more); ``progress``: a tqdm bar over the starts
       (default: 8 or more).
@@ -234,8 +236,11 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     - ``converged``: the result is feasible and the projected gradient of the
       Lagrangian, ``kkt_residual``, is below ``KKT_TOLERANCE`` (whatever SLSQP's reason
       for stopping, in ``message``: at an optimum it often reports a failed line search);
+      its multipliers are fitted over the constraints' gradients at the result and at
+      the iterates within ``KKT_RADIUS`` of it (P_pass has kinks: :func:`_kkt_residual`);
     - ``violation``: the largest scaled constraint violation (0 where feasible);
-      ``message``: SLSQP's reason for stopping; ``iterations``; ``pruned``: the start
+      ``message``: SLSQP's reason for stopping; ``iterations`` (the restoration's
+      included); ``pruned``: the start
       was ended by ``prune`` (then not converged, with its best iterate);
     - ``history``: per start, a dict of per-iteration lists ``objective``, ``p_pass``,
       ``goal_distance``;
