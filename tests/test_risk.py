@@ -283,3 +283,95 @@ def test_chunked_path_equals_one_call(tank):
     np.testing.assert_allclose(chunked, whole, rtol=1e-12)
     with pytest.raises(ValueError, match="chunk_size"):
         uj.pass_probability(tank, plans, obs, chunk_size=0)
+
+
+# -- derivatives by forward mode ----------------------------------------------------------
+
+def test_value_and_gradient_by_forward_mode_against_reverse_mode():
+    from uncertainty_jax._forward import value_and_gradient
+
+    def f(a, pair):
+        b, c = pair
+        return jnp.sum(jnp.sin(a) * b[0]) + jnp.prod(c) + jnp.sum(a.astype(jnp.float32)) ** 2
+
+    args = (jnp.array([0.3, -1.2]), (jnp.array([2.0, 5.0]), jnp.array([1.5, -0.5], jnp.float32)))
+    value, grad = value_and_gradient(f, args, (True, False, True))
+    g_a, (_, g_c) = jax.grad(f, argnums=(0, 1))(*args)
+    assert float(value) == pytest.approx(float(f(*args)), rel=1e-6)
+    np.testing.assert_allclose(grad, np.concatenate([g_a, g_c]), rtol=1e-6)
+    assert grad.dtype == jnp.float64  # the leaves' common type
+
+
+def _forward_mode_case(tank, paper, plans=None):
+    """A weighted sum of P_pass over ``plans`` perturbed copies of plan (48) (one plan,
+    unbatched, by default), differentiable in the plans, the wall's position and the
+    initial covariance."""
+    rng = np.random.default_rng(5)
+    vel = np.asarray(paper.velocities) * rng.uniform(0.97, 1.03, (plans or 1, 3, 1))
+    dur = np.asarray([[10.02, 9.97, 10.01], [9.9, 10.05, 10.1]])[:plans or 1]
+    weights = np.array([1.0, 0.5])[:plans or 1]
+    if plans is None:
+        vel, dur, weights = vel[0], dur[0], weights[0]
+    cov0 = np.diag([1e-4, 1e-4, 1e-5, 1e-3, 1e-3, 1e-4])
+
+    def total(vel, dur, x, c0):
+        wall = uj.Segment(jnp.stack([x, 0.0]), jnp.stack([x, 2.5]))
+        p = uj.pass_probability(tank, uj.Plan(vel, dur), [wall, lib(SQUARE)], num_times=61,
+                                initial_cov=c0)
+        return jnp.sum(p * weights)
+
+    args = (jnp.asarray(vel), jnp.asarray(dur), jnp.asarray(4.48), jnp.asarray(cov0))
+    return total, args, rng
+
+
+def _check_against_central_differences(total, args, rng):
+    grads = jax.grad(total, argnums=(0, 1, 2, 3))(*args)
+    # Central differences along one random direction in all four inputs at once.
+    dirs = [rng.standard_normal(np.shape(a)) for a in args]
+    dirs[0][..., 1] = 0.0  # no sway
+    dirs[3] = 1e-4 * (dirs[3] + dirs[3].T)
+    h = 1e-5
+    plus = total(*(a + h * d for a, d in zip(args, dirs)))
+    minus = total(*(a - h * d for a, d in zip(args, dirs)))
+    fd = float(plus - minus) / (2 * h)
+    along = sum(float(jnp.sum(g * d)) for g, d in zip(grads, dirs))
+    assert along == pytest.approx(fd, rel=1e-5, abs=1e-8)
+    return grads
+
+
+def test_pass_probability_derivatives_by_forward_mode(tank, paper):
+    """The JVP rule of ``pass_differentiable`` for one plan (its gradient by forward mode
+    through the moments and reverse mode through the estimator, then ``∇P · t``) against
+    central differences, with the plan, the wall and the initial covariance all
+    differentiated; and ``jax.jvp`` through the rule."""
+    total, args, rng = _forward_mode_case(tank, paper)
+    grads = _check_against_central_differences(total, args, rng)
+    _, tangent = jax.jvp(lambda x: total(args[0], args[1], x, args[3]), (args[2],),
+                         (jnp.asarray(1.0),))
+    assert float(tangent) == pytest.approx(float(grads[2]), rel=1e-10)
+
+
+@pytest.mark.slow
+def test_forward_mode_derivatives_equal_reverse_mode(tank, paper):
+    """The same gradients by plain reverse mode (the rule's method past
+    MAX_FORWARD_INPUTS); ``vmap`` over the single-plan ``grad``; and a batch of two
+    plans, which the rule differentiates by reverse mode, against central differences."""
+    import uncertainty_jax._risk as risk
+
+    total, args, _ = _forward_mode_case(tank, paper)
+    grads = jax.grad(total, argnums=(0, 1, 2, 3))(*args)
+    saved = risk.MAX_FORWARD_INPUTS
+    try:
+        risk.MAX_FORWARD_INPUTS = 0
+        reverse = jax.grad(total, argnums=(0, 1, 2, 3))(*args)
+    finally:
+        risk.MAX_FORWARD_INPUTS = saved
+    for g, r in zip(grads, reverse):
+        np.testing.assert_allclose(g, r, rtol=1e-9, atol=1e-12)
+    batch_total, batch_args, rng = _forward_mode_case(tank, paper, plans=2)
+    batch_grads = _check_against_central_differences(batch_total, batch_args, rng)
+    np.testing.assert_allclose(batch_grads[0][0], grads[0], rtol=1e-9, atol=1e-12)
+    per_plan = jax.vmap(jax.grad(lambda v, d: total(v, d, args[2], args[3])))(
+        batch_args[0], batch_args[1])
+    np.testing.assert_allclose(per_plan[0], grads[0], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(per_plan[1], 2.0 * batch_grads[0][1], rtol=1e-9, atol=1e-12)

@@ -10,6 +10,7 @@ a JVP rule that sends derivatives through the plain ``vmap``.
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -20,6 +21,7 @@ from ._batching import flat_inputs, grid_squarings, in_chunks, vmap_rows
 from ._crossings import position_moments
 from ._estimators import ESTIMATORS, check_estimator
 from ._extended import check_linearization, grid_moments
+from ._forward import dense_tangents, live_leaves, value_and_gradient, value_and_jacobian
 from ._moments import RESULTS
 from ._obstacles import cast_obstacles, check_obstacles
 from ._plan import Plan
@@ -53,9 +55,10 @@ def _grid_inputs(velocities, durations, num_times):
 _BLOCK = 64  # plans per block of the forward pass (see _pass_rows)
 
 
-def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings, num_times,
-              estimator, log_failure, linearization):
-    """One plan: the moments on the risk grid, then :func:`risk_on_grid`."""
+def _grid_process(vehicle, velocities, durations, mean0, cov0, squarings, num_times,
+                  linearization):
+    """One plan's Gaussian position process on the risk grid: ``((m (K, 4), p (K, 4, 4),
+    weights (K,)), result ())`` (:func:`._crossings.position_moments` of the moments)."""
     times, nu_r, weights = _grid_inputs(velocities, durations, num_times)
     about_mean = linearization != "reference"
     if about_mean:
@@ -68,9 +71,52 @@ def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings,
                                 squarings, "uniform")
         mean, cov, reference, result = moments.mean, moments.cov, moments.reference, \
             moments.result
-    risk = risk_on_grid(mean, cov, reference, nu_r, weights, obstacles, estimator,
-                        log_failure, about_mean=about_mean)
+    jitter = jnp.finfo(mean.dtype).eps ** 1.5
+    m, p = position_moments(mean, cov, reference, nu_r, jitter, about_mean)
+    return (m, p, weights), result
+
+
+def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings, num_times,
+              estimator, log_failure, linearization):
+    """One plan: the position process on the risk grid, then the estimator (as
+    :func:`risk_on_grid`); NaN where the moments are invalid."""
+    (m, p, weights), result = _grid_process(vehicle, velocities, durations, mean0, cov0,
+                                            squarings, num_times, linearization)
+    risk = ESTIMATORS[estimator](m, p, weights, obstacles, log_failure)
     return jnp.where(result == RESULTS.successful, risk, jnp.nan)
+
+
+def _pass_one_split_gradient(args, live, squarings, num_times, estimator, log_failure,
+                             linearization):
+    """One plan's risk and its gradient over the ``live`` leaves of ``args`` (as
+    :func:`._forward.value_and_gradient`), split at the position process: forward mode
+    through the moments (few inputs, a long scan), reverse mode through the estimator
+    (many outputs of the moments, few of it: its cost stays that of the forward pass
+    however many edges the obstacles have)."""
+    obstacles = args[5]
+    n_plan = len(jax.tree.leaves(args[:5]))
+    live_plan, live_obs = live[:n_plan], live[n_plan:]
+
+    def process(*plan_args):
+        parts, result = _grid_process(*plan_args, squarings, num_times, linearization)
+        return parts, result.astype(parts[0].dtype)  # a float, so that jvp carries it
+
+    if any(live_plan):
+        (parts, result), d_parts = value_and_jacobian(process, args[:5], live_plan)
+    else:
+        parts, result = process(*args[:5])
+    risk, g = value_and_gradient(
+        lambda m, p, w, obs: ESTIMATORS[estimator](m, p, w, obs, log_failure),
+        (*parts, obstacles), (True, True, True) + live_obs, "reverse")
+    sizes = [x.size for x in parts]
+    grads = []
+    if any(live_plan):
+        g_parts = g[:sum(sizes)]
+        d_flat = jnp.concatenate([d.reshape(d.shape[0], -1) for d in d_parts[0]], axis=-1)
+        grads.append(d_flat @ g_parts)
+    grads.append(g[sum(sizes):])
+    ok = result == RESULTS.successful
+    return jnp.where(ok, risk, jnp.nan), jnp.concatenate(grads)
 
 
 def _pass_vmapped(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_batched,
@@ -131,6 +177,107 @@ def pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squa
     # rule would trace the whole program a second time under differentiation.
     risk = _pass_vmapped(*args) if rows[0].shape[0] <= _BLOCK else _pass_rows(*args)
     return risk.reshape(batch)
+
+
+#: The derivative rule of :func:`pass_differentiable` takes forward mode for batches of
+#: up to this many plans, each with at most MAX_FORWARD_INPUTS differentiated numbers
+#: (4 per maneuver for a plan, more with a vehicle's or obstacles' parameters), and
+#: reverse mode otherwise. Measured (one plan of 3 maneuvers, the Table I wall, 2-core
+#: CPU): the jitted gradient of one plan compiled in 12.5 s by forward mode against
+#: 17.3 s by reverse mode, at about the same run time; at 4 plans and more, reverse mode
+#: ran twice as fast per plan (``benchmarks/README.md``).
+FORWARD_MAX_PLANS = 1
+MAX_FORWARD_INPUTS = 64
+
+
+@functools.partial(jit, static_argnames=("live", "method", "squarings", "batch", "dtype",
+                                             "num_times", "estimator", "log_failure",
+                                             "linearization"))
+def pass_gradient_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, live,
+                          method, squarings, batch, dtype, num_times, estimator,
+                          log_failure, linearization):
+    """:func:`pass_batched`, and each plan's gradient with respect to its own inputs
+    (its rows of the broadcast batch, and the shared vehicle and obstacles) that ``live``
+    flags, by ``method`` (:func:`._forward.value_and_gradient`): ``(risk batch,
+    gradient batch + (n,))``, the gradient raveled in the leaf order of
+    ``(vehicle, velocities, durations, mean0, cov0, obstacles)``. Over the plans by the
+    plain ``vmap`` (reverse mode through the blocked loop of :func:`_pass_rows` stacks
+    its residuals per block)."""
+    vehicle, vehicle_batched, *rows = flat_inputs(vehicle, velocities, durations, mean0,
+                                                  cov0, batch, dtype)
+
+    def one(veh, *xs):
+        if method == "forward":
+            return _pass_one_split_gradient((veh, *xs, obstacles), live, squarings,
+                                            num_times, estimator, log_failure,
+                                            linearization)
+        return value_and_gradient(
+            lambda *a: _pass_one(*a, squarings, num_times, estimator, log_failure,
+                                 linearization), (veh, *xs, obstacles), live, method)
+
+    in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0)
+    risk, grad = vmap_rows(one, in_axes=in_axes)(vehicle, *rows)
+    return risk.reshape(batch), grad.reshape(batch + grad.shape[-1:])
+
+
+def _pass_value(vehicle, velocities, durations, mean0, cov0, obstacles, options):
+    kw = {k: v for k, v in options if k != "method"}
+    return pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, **kw)
+
+
+pass_differentiable = jax.custom_jvp(_pass_value, nondiff_argnums=(6,))
+pass_differentiable.__doc__ = """:func:`pass_batched` (its keyword options as the
+sorted items ``options``; with ``("method", "forward" | "reverse")`` among them, the
+derivative rule's method is that one), with the derivative rule below.
+
+The JVP rule computes each plan's gradient with respect to the differentiated inputs
+(those whose tangents are not symbolic zeros) in one compiled program,
+:func:`pass_gradient_batched`, and returns ``∇P · t``: ``jax.grad`` then transposes
+only that product. Under an eager ``jax.grad`` the rule's primals are concrete, so that
+program is compiled on its own, with :mod:`._jit`'s options (the loop emitters, which
+halve its compile), where before the whole differentiated program took the plain
+``jax.jit``'s. A single plan's gradient is taken by forward mode, whose program traces
+and compiles faster than reverse mode's; batches take reverse mode
+(:data:`FORWARD_MAX_PLANS`)."""
+
+
+def _pass_jvp(options, primals, tangents):
+    live = live_leaves(primals, tangents)
+    kw = dict(options)
+    forced = kw.pop("method", None)
+    vehicle = primals[0]
+    core = len(vehicle.batch_shape)
+    batch = kw["batch"]
+    m = primals[1].shape[-2]
+    # The numbers of one plan in each leaf: the vehicle's own (past its batch axes) and
+    # the plan's rows; the obstacles are shared.
+    tails = ([x.shape[core:] for x in jax.tree.leaves(vehicle)]
+             + [(m, 3), (m,), (6,), (6, 6)]
+             + [x.shape for x in jax.tree.leaves(primals[5])])
+    count = sum(math.prod(t) for t, flag in zip(tails, live) if flag)
+    if count == 0:
+        value = _pass_value(*primals, options)
+        return value, jnp.zeros_like(value)
+    size = math.prod(batch)
+    method = forced or ("forward" if size <= FORWARD_MAX_PLANS
+                        and count <= MAX_FORWARD_INPUTS else "reverse")
+    value, grad = pass_gradient_batched(*primals, live=live, method=method, **kw)
+    dtype = kw["dtype"]
+    parts = []
+    for leaf, t, tail, flag in zip(jax.tree.leaves(primals),
+                                   jax.tree.leaves(dense_tangents(primals, tangents)),
+                                   tails, live):
+        if flag:
+            shared = leaf.ndim == len(tail)  # no batch axes of its own
+            full = tail if shared else batch + tail
+            t = jnp.broadcast_to(jnp.asarray(t, dtype), full).reshape((-1,))
+            parts.append(jnp.broadcast_to(t, (size, t.shape[0])) if shared
+                         else t.reshape(size, -1))
+    t_flat = jnp.concatenate(parts, axis=-1).reshape(batch + (count,))
+    return value, jnp.sum(grad * t_flat, axis=-1)
+
+
+pass_differentiable.defjvp(_pass_jvp, symbolic_zeros=True)
 
 
 def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
@@ -209,8 +356,8 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
     size = int(np.prod(batch, dtype=np.int64))
     leaves = (plan.velocities, plan.durations, mean0, cov0) + tuple(jax.tree.leaves(vehicle))
     if size <= chunk_size or not _checks.is_concrete(*leaves):
-        out = pass_batched(vehicle, plan.velocities, plan.durations, mean0, cov0,
-                           obstacles, batch=batch, **kwargs)
+        out = pass_differentiable(vehicle, plan.velocities, plan.durations, mean0, cov0,
+                                  obstacles, tuple(sorted(dict(kwargs, batch=batch).items())))
     else:
         out = _pass_chunked(vehicle, plan, mean0, cov0, obstacles, batch, int(chunk_size),
                             progress, kwargs)
