@@ -198,25 +198,47 @@ def pass_gradient_batched(vehicle, velocities, durations, mean0, cov0, obstacles
                           log_failure, linearization):
     """:func:`pass_batched`, and each plan's gradient with respect to its own inputs
     (its rows of the broadcast batch, and the shared vehicle and obstacles) that ``live``
-    flags, by ``method`` (:func:`._forward.value_and_gradient`): ``(risk batch,
-    gradient batch + (n,))``, the gradient raveled in the leaf order of
-    ``(vehicle, velocities, durations, mean0, cov0, obstacles)``. Over the plans by the
-    plain ``vmap`` (reverse mode through the blocked loop of :func:`_pass_rows` stacks
-    its residuals per block)."""
+    flags: ``(risk batch, gradient batch + (n,))``, the gradient raveled in the leaf
+    order of ``(vehicle, velocities, durations, mean0, cov0, obstacles)``. ``method``:
+    ``"forward"`` (:func:`_pass_one_split_gradient` per plan) or ``"reverse"`` (the
+    gradient of the batch's sum through the plain ``vmap``, as the blocked loop of
+    :func:`_pass_rows` would stack its residuals per block)."""
     vehicle, vehicle_batched, *rows = flat_inputs(vehicle, velocities, durations, mean0,
                                                   cov0, batch, dtype)
-
-    def one(veh, *xs):
-        if method == "forward":
+    size = rows[0].shape[0]
+    if method == "forward":
+        def one(veh, *xs):
             return _pass_one_split_gradient((veh, *xs, obstacles), live, squarings,
                                             num_times, estimator, log_failure,
                                             linearization)
-        return value_and_gradient(
-            lambda *a: _pass_one(*a, squarings, num_times, estimator, log_failure,
-                                 linearization), (veh, *xs, obstacles), live, method)
 
-    in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0)
-    risk, grad = vmap_rows(one, in_axes=in_axes)(vehicle, *rows)
+        in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0)
+        risk, grad = vmap_rows(one, in_axes=in_axes)(vehicle, *rows)
+        return risk.reshape(batch), grad.reshape(batch + grad.shape[-1:])
+    # Reverse mode: the gradient of the batch's sum, in which each plan's rows reach its
+    # own risk only; the differentiated shared leaves (the vehicle's, the obstacles')
+    # are given one copy per plan, so that their gradient is per plan too.
+    args = (vehicle, *rows, obstacles)
+    leaves, tree = jax.tree.flatten(args)
+    n_vehicle = len(jax.tree.leaves(vehicle))
+    per_plan = [vehicle_batched if i < n_vehicle else i < n_vehicle + 4
+                for i in range(len(leaves))]
+    leaves = [x if own or not flag else jnp.broadcast_to(x, (size,) + x.shape)
+              for x, own, flag in zip(leaves, per_plan, live)]
+    axes = tree.unflatten([0 if own or flag else None for own, flag in zip(per_plan, live)])
+    picked = [i for i, flag in enumerate(live) if flag]
+
+    def total(values):
+        new = list(leaves)
+        for i, value in zip(picked, values):
+            new[i] = value
+        risk = jax.vmap(lambda *a: _pass_one(*a, squarings, num_times, estimator,
+                                             log_failure, linearization),
+                        in_axes=axes)(*tree.unflatten(new))
+        return jnp.sum(risk), risk
+
+    grads, risk = jax.grad(total, has_aux=True)([leaves[i] for i in picked])
+    grad = jnp.concatenate([g.reshape(size, -1).astype(risk.dtype) for g in grads], axis=-1)
     return risk.reshape(batch), grad.reshape(batch + grad.shape[-1:])
 
 
