@@ -182,10 +182,11 @@ def pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squa
 #: The derivative rule of :func:`pass_differentiable` takes forward mode for batches of
 #: up to this many plans, each with at most MAX_FORWARD_INPUTS differentiated numbers
 #: (4 per maneuver for a plan, more with a vehicle's or obstacles' parameters), and
-#: reverse mode otherwise. Measured (one plan of 3 maneuvers, the Table I wall, 2-core
-#: CPU): the jitted gradient of one plan compiled in 12.5 s by forward mode against
-#: 17.3 s by reverse mode, at about the same run time; at 4 plans and more, reverse mode
-#: ran twice as fast per plan (``benchmarks/README.md``).
+#: reverse mode otherwise. Measured (plan (48), the Table I wall, 2-core CPU): one
+#: plan's gradient program traced, lowered and compiled in 9.3 against 11.6 s by reverse
+#: mode and ran 1.6× longer (20.8 against 13.1 ms); a first eager ``jax.grad`` took 0.61×
+#: the time of before. At 4 plans and more, forward mode ran twice as slow per plan
+#: (``benchmarks/README.md``).
 FORWARD_MAX_PLANS = 1
 MAX_FORWARD_INPUTS = 64
 
