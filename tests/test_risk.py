@@ -375,3 +375,22 @@ def test_forward_mode_derivatives_equal_reverse_mode(tank, paper):
         batch_args[0], batch_args[1])
     np.testing.assert_allclose(per_plan[0], grads[0], rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(per_plan[1], 2.0 * batch_grads[0][1], rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_sigma_linearization_gradient_is_finite_and_matches_differences(tank, paper):
+    """``linearization="sigma"`` (sigma points from ``eigh`` of a covariance that starts
+    at zero, where forward mode's derivative is NaN) is differentiated by reverse mode."""
+    obs = [lib(WALL), uj.Circle([4.7, 1.0], 0.2)]
+    dur = jnp.asarray([10.02, 9.97, 10.01])
+
+    def f(vel):
+        return uj.pass_probability(tank, uj.Plan(vel, dur), obs, num_times=61,
+                                   linearization="sigma")
+
+    g = np.asarray(jax.grad(f)(paper.velocities))
+    assert np.all(np.isfinite(g))
+    d = np.array([[1.0, 0.0, 0.5], [-0.5, 0.0, 1.0], [0.3, 0.0, -0.2]])
+    h = 1e-5
+    fd = float(f(paper.velocities + h * d) - f(paper.velocities - h * d)) / (2 * h)
+    assert float(np.sum(g * d)) == pytest.approx(fd, rel=1e-5, abs=1e-8)
