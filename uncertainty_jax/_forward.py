@@ -34,13 +34,6 @@ def live_leaves(primals, tangents) -> tuple[bool, ...]:
                  for x, t in zip(leaves, tree.flatten_up_to(tangents)))
 
 
-def dense_tangents(primals, tangents):
-    """``tangents`` with each symbolic zero replaced by zeros of its primal's shape."""
-    leaves, tree = jax.tree.flatten(primals)
-    return tree.unflatten([jnp.zeros(x.shape, x.dtype) if isinstance(t, SymbolicZero)
-                           else t for x, t in zip(leaves, tree.flatten_up_to(tangents))])
-
-
 def _flat_live(args, live):
     """The ``live`` leaves of ``args`` raveled into one vector, and the function that
     puts such a vector back in their places."""
@@ -75,7 +68,7 @@ def value_and_gradient(fun, args, live, method="forward"):
     flagged in ``live`` (:func:`live_leaves`), raveled and concatenated in leaf order:
     ``(value, grad (n,))``. ``method``: ``"forward"`` (:func:`value_and_jacobian`) or
     ``"reverse"`` (``jax.value_and_grad``)."""
+    if method != "reverse":
+        return value_and_jacobian(fun, args, live)
     x0, rebuild = _flat_live(args, live)
-    if method == "reverse":
-        return jax.value_and_grad(lambda x: fun(*rebuild(x)))(x0)
-    return value_and_jacobian(fun, args, live)
+    return jax.value_and_grad(lambda x: fun(*rebuild(x)))(x0)

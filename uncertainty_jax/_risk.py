@@ -4,7 +4,8 @@ Per plan, the moments on an even grid of the plan's duration (the closed form of
 ``_propagate`` or the extended propagation of ``_extended``), the Gaussian position
 process from them (``_crossings``), and an estimator (``_estimators``); over the batch,
 blocks of plans in one compiled program, chunks on the host for very large batches, and
-a JVP rule that sends derivatives through the plain ``vmap``.
+a JVP rule (:data:`pass_differentiable`) that computes each plan's gradient in a program
+of its own and returns ``∇P · t``.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from ._batching import flat_inputs, grid_squarings, in_chunks, vmap_rows
 from ._crossings import position_moments
 from ._estimators import ESTIMATORS, check_estimator
 from ._extended import check_linearization, grid_moments
-from ._forward import dense_tangents, live_leaves, value_and_gradient, value_and_jacobian
+from ._forward import live_leaves, value_and_gradient, value_and_jacobian
 from ._moments import RESULTS
 from ._obstacles import cast_obstacles, check_obstacles
 from ._plan import Plan
@@ -244,14 +245,13 @@ def pass_gradient_batched(vehicle, velocities, durations, mean0, cov0, obstacles
 
 
 def _pass_value(vehicle, velocities, durations, mean0, cov0, obstacles, options):
-    kw = {k: v for k, v in options if k != "method"}
-    return pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, **kw)
+    return pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles,
+                        **dict(options))
 
 
 pass_differentiable = jax.custom_jvp(_pass_value, nondiff_argnums=(6,))
 pass_differentiable.__doc__ = """:func:`pass_batched` (its keyword options as the
-sorted items ``options``; with ``("method", "forward" | "reverse")`` among them, the
-derivative rule's method is that one), with the derivative rule below.
+sorted items ``options``), with the derivative rule below.
 
 The JVP rule computes each plan's gradient with respect to the differentiated inputs
 (those whose tangents are not symbolic zeros) in one compiled program,
@@ -267,7 +267,6 @@ and compiles faster than reverse mode's; batches take reverse mode
 def _pass_jvp(options, primals, tangents):
     live = live_leaves(primals, tangents)
     kw = dict(options)
-    forced = kw.pop("method", None)
     vehicle = primals[0]
     core = len(vehicle.batch_shape)
     batch = kw["batch"]
@@ -285,15 +284,13 @@ def _pass_jvp(options, primals, tangents):
     # ``"sigma"`` takes reverse mode: its sigma points come from ``eigh`` of the
     # covariance, whose forward-mode derivative at the start (Σ = 0, all eigenvalues
     # equal) is 0·∞ = NaN.
-    method = forced or ("forward" if size <= FORWARD_MAX_PLANS
-                        and count <= MAX_FORWARD_INPUTS
-                        and kw["linearization"] != "sigma" else "reverse")
+    method = ("forward" if size <= FORWARD_MAX_PLANS and count <= MAX_FORWARD_INPUTS
+              and kw["linearization"] != "sigma" else "reverse")
     value, grad = pass_gradient_batched(*primals, live=live, method=method, **kw)
     dtype = kw["dtype"]
     parts = []
-    for leaf, t, tail, flag in zip(jax.tree.leaves(primals),
-                                   jax.tree.leaves(dense_tangents(primals, tangents)),
-                                   tails, live):
+    leaves, tree = jax.tree.flatten(primals)
+    for leaf, t, tail, flag in zip(leaves, tree.flatten_up_to(tangents), tails, live):
         if flag:
             shared = leaf.ndim == len(tail)  # no batch axes of its own
             full = tail if shared else batch + tail
