@@ -121,6 +121,49 @@ def test_start_inside_a_polygon_has_zero_pass_probability(tank, paper):
         assert float(uj.pass_probability(tank, paper, [start], estimator=est)) == 0.0
 
 
+# Obstacles near plan (48), none of them met by the mean path, so that no worst-instant
+# cap binds: walls beyond the turn and beyond the last leg, a triangle inside the turn,
+# a disc (a 32-gon) and a box beside the first leg.
+SPREAD = [uj.Segment([4.48, 0.0], [4.48, 2.5]),
+          uj.Polygon([[3.55, 0.9], [4.12, 1.2], [3.55, 1.5]]),
+          uj.Segment([0.0, 4.4], [2.5, 4.4]), uj.Circle([1.0, 3.0], 0.3),
+          uj.Polygon([[1.0, -0.45], [1.6, -0.45], [1.6, -0.25], [1.0, -0.25]])]
+
+
+def test_obstacle_lists_combine_as_their_members(tank, paper):
+    # The estimators treat the walls and the regions of a list together (stacked, one
+    # program for all); against each obstacle alone: Rice's P_pass is the product of the
+    # members' (obstacles are taken as independent), in any order, and the union bound's
+    # failure is the sum of the members'.
+    mom = uj.propagate(tank, paper, np.linspace(0.0, float(paper.total_duration), 101))
+    single = [float(uj.pass_probability_from_moments(mom, paper, [ob])) for ob in SPREAD]
+    assert all(0.9 < x < 1.0 for x in single[:2])
+    for obs in (SPREAD, SPREAD[::-1]):
+        np.testing.assert_allclose(float(uj.pass_probability_from_moments(mom, paper, obs)),
+                                   np.prod(single), rtol=1e-13)
+    regions = [ob for ob in SPREAD if ob.closed]
+    fail = [1.0 - float(uj.pass_probability_from_moments(mom, paper, [ob], estimator="union"))
+            for ob in regions]
+    assert min(fail) > 1e-8
+    np.testing.assert_allclose(
+        1.0 - float(uj.pass_probability_from_moments(mom, paper, regions, estimator="union")),
+        sum(fail), rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_obstacle_list_gradients_are_their_members(tank, paper):
+    # log P_pass of a list is the sum of its members' (above), so its gradient with
+    # respect to each obstacle's parameters is that obstacle's alone.
+    def log_pass(obs):
+        return jnp.log(uj.pass_probability(tank, paper, obs, num_times=101))
+
+    whole = jax.grad(log_pass)(SPREAD)
+    for i, ob in enumerate(SPREAD):
+        alone = jax.grad(log_pass)([ob])[0]
+        for a, b in zip(jax.tree.leaves(whole[i]), jax.tree.leaves(alone)):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
 def test_wall_tangent_to_the_mean_path(tank, paper):
     # The mean path reaches x ≈ 4.367 in the turn; a wall there is grazed by half the
     # paths at that instant and by more over the whole encounter.

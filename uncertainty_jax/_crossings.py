@@ -18,8 +18,9 @@ moments ``ē₀, Σ₀`` (:func:`position_moments`). This module holds what the 
   Stochastic Processes*, 1967, ch. 10, for the non-stationary form);
 - :func:`segment_first_crossings`: a wall's first touches, from a balance of the
   untouched paths on either side of its line;
-- :func:`region_probability`, :func:`log_exit_bound`: the probability of being inside a
-  convex region, and a cheap bound on that of being outside;
+- :func:`region_probability`, :func:`log_exit_bound` (:func:`log_beyond_lines`): the
+  probability of being inside a convex region, and a cheap bound on that of being
+  outside;
 - :func:`segment_side`, :func:`wall_region`: the side a wall is seen from along the mean
   path, and the square behind it that stands for its region.
 """
@@ -172,9 +173,19 @@ def log_exit_bound(m, p, vertices):
     edge = jnp.roll(vertices, -1, axis=-2) - vertices
     normal = jnp.stack([edge[..., 1], -edge[..., 0]], -1)  # outward for CCW
     normal = normal / jnp.linalg.norm(normal, axis=-1, keepdims=True)
-    sigma = jnp.sqrt(jnp.sum(mv(p[:, None], normal) * normal, -1))
-    depth = jnp.sum(normal * (vertices - m[:, None, :]), -1) / sigma
-    return jax.scipy.special.logsumexp(log_ndtr(-depth), axis=-1)
+    return jax.scipy.special.logsumexp(log_beyond_lines(m, p, vertices, normal), axis=-1)
+
+
+def log_beyond_lines(m, p, a, n):
+    """log P(p beyond each line), ``log Φ(−n·(a − m)/σ)`` with ``σ² = nᵀPn``: the
+    terms of :func:`log_exit_bound`. ``m`` (K, 2), ``p`` (K, 2, 2); each line through
+    ``a`` with unit normal ``n`` (pointing to the side counted), (K, E, 2) or (E, 2)
+    shared by all times; returns (K, E)."""
+    a, n = jnp.broadcast_to(a, m.shape[:1] + a.shape[-2:]), \
+        jnp.broadcast_to(n, m.shape[:1] + n.shape[-2:])
+    sigma = jnp.sqrt(jnp.sum(mv(p[:, None], n) * n, -1))
+    depth = jnp.sum(n * (a - m[:, None, :]), -1) / sigma
+    return log_ndtr(-depth)
 
 
 FREE, PENDING, LOCKED = 0, 1, 2  # segment_side modes

@@ -48,6 +48,12 @@ region is the square behind it (side = its length) as seen from the paths' side
 (:func:`._crossings.wall_region`), and it caps the crossing estimate only where the mean
 path itself has hit the wall.
 
+**One program for all the obstacles of a kind.** The walls of a list are evaluated
+together (``vmap`` over their stacked ends), and so are the regions: all their edges in
+one call of the crossing rate, summed per region by a static mask (:class:`Regions`,
+:func:`group_obstacles`). A program's size, and its compile time, then grow little with
+the number of obstacles (``benchmarks/README.md``).
+
 A new estimator subclasses :class:`Estimator` and is added to :data:`ESTIMATORS`.
 """
 
@@ -55,12 +61,15 @@ from __future__ import annotations
 
 import abc
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from ._crossings import (LOCKED, RESOLVED, edge_rates, log_exit_bound, region_probability,
-                         segment_first_crossings, wall_region)
+from ._batching import vmap_rows
+from ._crossings import (LOCKED, RESOLVED, edge_rates, log_beyond_lines, log_exit_bound,
+                         region_probability, segment_first_crossings, wall_region)
 from ._obstacles import edges
 from ._special import log1mexp
 
@@ -87,41 +96,44 @@ class Crossings(Estimator):
 
     def __call__(self, m, p, weights, obstacles, log_failure):
         m_pos, p_pos = m[:, :2], p[:, :2, :2]
-        log_rates, capping, start = [], [], []
-        for ob in obstacles:
-            a, u, n, length = edges(ob)
-            if not ob.closed:
-                a, u, n, length = a[0], u[0], n[0], length[0]
+        walls, regions = group_obstacles(obstacles)
+        log_w = jnp.log(weights)
+        log_nu, capping = [], []  # per obstacle (walls, then regions); per time
+        if walls is not None:
+            def wall(a, u, n, length):
                 verts, mode = wall_region(m, p, a, u, n, length)
-                log_rates.append(segment_first_crossings(m, p, a, u, n, length, weights)[None])
                 # Only where the mean path has hit the wall is being behind it a sure
                 # failure.
-                capping.append(jnp.where(mode == LOCKED, log_exit_bound(m_pos, p_pos, verts),
-                                         0.0))
-                continue
-            verts = _broadcast_region(ob, m)
+                cap = jnp.where(mode == LOCKED, log_exit_bound(m_pos, p_pos, verts), 0.0)
+                return segment_first_crossings(m, p, a, u, n, length, weights), cap
+
+            rates, caps = vmap_rows(wall)(*walls)  # (W, K) each
+            log_nu.append(jax.scipy.special.logsumexp(rates + log_w, axis=-1))
+            capping.append(jnp.min(caps))
+        q0 = jnp.zeros((), m.dtype)
+        if regions is not None:
+            # Every region's edges in one program: crossings counted inwards, and the
+            # exit bound's terms, then summed per region (``regions.owner``).
+            a, u, n, length = regions.edges
             k, e = m.shape[0], a.shape[0]
-            log_rates.append(edge_rates(
-                m, p, a, jnp.broadcast_to(u[:, None], (e, k, 2)),
-                jnp.broadcast_to(n[:, None], (e, k, 2)), length,
-                -jnp.ones((e, k), m.dtype)))  # counted inwards
-            capping.append(log_exit_bound(m_pos, p_pos, verts))
-            start.append(region_probability(m_pos[:1], p_pos[:1], verts[:1]))
-        # The worst instant bounds P_pass from above: P(outside all) <= P(outside each).
-        log_cap = jnp.minimum(jnp.min(jnp.stack(capping)), 0.0)
-        log_w = jnp.log(weights)
-        log_nu = jnp.stack([jax.scipy.special.logsumexp(r + log_w)
-                            for r in log_rates])  # per obstacle
+            rates = edge_rates(m, p, a, jnp.broadcast_to(u[:, None], (e, k, 2)),
+                               jnp.broadcast_to(n[:, None], (e, k, 2)), length,
+                               -jnp.ones((e, k), m.dtype))  # (E, K)
+            log_nu.append(regions.sum_log(rates + log_w, True))
+            beyond = jnp.swapaxes(log_beyond_lines(m_pos, p_pos, a, n), 0, 1)  # (E, K)
+            capping.append(jnp.min(regions.sum_log(beyond, False)))
+            q_start, lo_start = regions.probability(m_pos[:1], p_pos[:1])
+            q0, log_start = _combine_regions(q_start, lo_start)
+        log_nu = jnp.concatenate(log_nu)  # per obstacle
         nu = jnp.exp(log_nu)
         log_pass = -jnp.sum(nu) if self.poisson else jnp.sum(_log_exclusive(nu))
-        q0 = jnp.zeros((), m.dtype)
-        if start:  # P(start outside every region)
-            q0, log_start = _combine_regions(start)
+        if regions is not None:  # P(start outside every region)
             q0, log_start = q0[0], log_start[0]
             log_pass = log_pass + log_start
-        # Cap with the worst instant (this is what brings a mean path straight through an
-        # obstacle to P ≈ 0, with a gradient pointing out).
-        log_pass = jnp.minimum(log_pass, log_cap)
+        # Cap with the worst instant, which bounds P_pass from above: P(outside all) <=
+        # P(outside each). This is what brings a mean path straight through an obstacle
+        # to P ≈ 0, with a gradient pointing out.
+        log_pass = jnp.minimum(log_pass, jnp.minimum(jnp.min(jnp.stack(capping)), 0.0))
         if not log_failure:
             return jnp.exp(log_pass)
         # log(1 − P): from log P where it is not tiny, else from ν and q₀ directly.
@@ -141,15 +153,21 @@ class _PerTime(Estimator):
 
     def __call__(self, m, p, weights, obstacles, log_failure):
         m_pos, p_pos = m[:, :2], p[:, :2, :2]
-        region = []
-        for ob in obstacles:
-            if ob.closed:
-                verts = _broadcast_region(ob, m)
-            else:
-                a, u, n, length = (x[0] for x in edges(ob))
+        walls, regions = group_obstacles(obstacles)
+        q, lo = [], []  # (obstacles, K) each
+        if walls is not None:
+            def wall(a, u, n, length):
                 verts, _ = wall_region(m, p, a, u, n, length)
-            region.append(region_probability(m_pos, p_pos, verts))
-        q_t, log_out = _combine_regions(region)
+                return region_probability(m_pos, p_pos, verts)
+
+            q_w, lo_w = vmap_rows(wall)(*walls)
+            q.append(q_w)
+            lo.append(lo_w)
+        if regions is not None:
+            q_r, lo_r = regions.probability(m_pos, p_pos)
+            q.append(q_r)
+            lo.append(lo_r)
+        q_t, log_out = _combine_regions(jnp.concatenate(q), jnp.concatenate(lo))
         return self.combine(q_t, log_out, log_failure)
 
     @abc.abstractmethod
@@ -191,17 +209,64 @@ def check_estimator(estimator) -> str:
     return estimator
 
 
-def _broadcast_region(ob, m):
-    verts = ob.boundary()
-    return jnp.broadcast_to(verts, (m.shape[0],) + verts.shape)
+class Regions(NamedTuple):
+    """The regions of an obstacle list, stacked so that each computation is traced once
+    for all of them (a program's size, and its compile time, then do not grow with the
+    number of regions): every edge, and the vertices grouped by their count."""
+
+    edges: tuple              # (a, u, n, length): every region's edges, (E, 2) or (E,)
+    owner: np.ndarray         # (R, E) bool, static: the edges of each region
+    vertices: tuple           # per vertex count V: (R_V, V, 2), CCW
+    order: np.ndarray         # the regions' places in ``vertices`` order, static
+
+    def sum_log(self, x, over_time):
+        """Per region, ``log Σ exp(x)`` over its edges, ``x`` (E, K) per edge and time:
+        (R,) summed over the times too (``over_time``), else (R, K)."""
+        axes = (-2, -1) if over_time else (-2,)
+        if self.owner.shape[0] == 1:
+            return jax.scipy.special.logsumexp(x, axis=axes)[None]
+        mask = jnp.asarray(self.owner)[:, :, None]
+        return jax.scipy.special.logsumexp(jnp.where(mask, x[None], -jnp.inf), axis=axes)
+
+    def probability(self, m, p):
+        """:func:`._crossings.region_probability` of every region at every time of
+        ``m`` (K, 2), ``p`` (K, 2, 2): ``(q, log P(outside))``, (R, K) each."""
+        def one(verts):
+            return region_probability(m, p, jnp.broadcast_to(verts, m.shape[:1] + verts.shape))
+
+        parts = [vmap_rows(one)(v) for v in self.vertices]
+        q = jnp.concatenate([x for x, _ in parts])[self.order]
+        lo = jnp.concatenate([x for _, x in parts])[self.order]
+        return q, lo
 
 
-def _combine_regions(region):
-    """Per time: P(p(t) in some region) (regions are taken as disjoint), and
-    log P(p(t) in none), from the exit bounds where that is below resolution."""
-    q_t = jnp.minimum(sum(q for q, _ in region), 1.0)
+def group_obstacles(obstacles):
+    """``(walls, regions)``: the walls' ``(a, u, n, length)`` stacked along a leading
+    axis (or None), and the regions as :class:`Regions` (or None), each in list order."""
+    walls = [tuple(x[0] for x in edges(ob)) for ob in obstacles if not ob.closed]
+    walls = tuple(jnp.stack(x) for x in zip(*walls)) if walls else None
+    closed = [ob for ob in obstacles if ob.closed]
+    if not closed:
+        return walls, None
+    parts = [edges(ob) for ob in closed]
+    counts = [x[0].shape[0] for x in parts]
+    owner = np.repeat(np.eye(len(closed), dtype=bool), counts, axis=1)
+    boundaries = [ob.boundary() for ob in closed]
+    sizes = sorted(set(counts))
+    vertices = tuple(jnp.stack([b for b, c in zip(boundaries, counts) if c == v])
+                     for v in sizes)
+    placed = [i for v in sizes for i, c in enumerate(counts) if c == v]
+    return walls, Regions(tuple(jnp.concatenate(x) for x in zip(*parts)), owner, vertices,
+                          np.argsort(placed))
+
+
+def _combine_regions(q, lo):
+    """Per time, from ``q`` = P(p(t) in each region) and log P(outside it), (R, K): P(p(t)
+    in some region) (regions are taken as disjoint), and log P(p(t) in none), from the
+    exit bounds where that is below resolution."""
+    q_t = jnp.minimum(jnp.sum(q, axis=0), 1.0)
     resolved = q_t < 1.0 - RESOLVED
-    deep = jnp.min(jnp.stack([lo for _, lo in region]), axis=0)
+    deep = jnp.min(lo, axis=0)
     return q_t, jnp.where(resolved, jnp.log1p(-jnp.where(resolved, q_t, 0.0)), deep)
 
 
