@@ -187,6 +187,61 @@ def test_pass_probability_follows_the_nonlinear_plant(tank, paper):
     assert frac - p_ref > 0.03
 
 
+def test_principal_root_derivative_rule():
+    """The sigma points' square root (``_extended.principal_root``): its derivative rule
+    against central differences of an unscented average (which does not depend on the
+    signs ``eigh`` gives the axes), and finite where ``eigh``'s own rule is not: at Σ = 0
+    (the plan's start) and at repeated eigenvalues."""
+    from uncertainty_jax._extended import principal_root, sigma_points
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(6, 6))
+    cov = 0.1 * a @ a.T
+    mean = rng.normal(size=6)
+    t = rng.normal(size=(6, 6))
+    t = t + t.T
+
+    def average(c):
+        pts = sigma_points(mean, c)
+        f = jnp.stack([jnp.sin(pts[:, 0]) * pts[:, 1], jnp.cos(pts[:, 5]) * pts[:, 3] ** 2,
+                       jnp.exp(0.3 * pts[:, 2]) * pts[:, 4]], -1)
+        return jnp.mean(f, axis=0)
+
+    _, tangent = jax.jvp(average, (cov,), (t,))
+    h = 1e-5
+    fd = (average(cov + h * t) - average(cov - h * t)) / (2 * h)
+    np.testing.assert_allclose(tangent, fd, rtol=1e-6, atol=1e-9)
+    cotangent = jax.grad(lambda c: average(c)[1])(cov)
+    assert float(jnp.sum(cotangent * t)) == pytest.approx(float(tangent[1]), rel=1e-12)
+    for c, dc in ((jnp.zeros((6, 6)), jnp.zeros((6, 6))), (0.2 * jnp.eye(6), t)):
+        _, d_root = jax.jvp(principal_root, (c,), (dc,))
+        assert bool(jnp.all(jnp.isfinite(d_root)))
+    _, d_root = jax.jvp(principal_root, (jnp.zeros((6, 6)),), (jnp.zeros((6, 6)),))
+    assert float(jnp.max(jnp.abs(d_root))) == 0.0
+
+
+@pytest.mark.slow
+def test_sigma_linearization_derivatives_by_forward_mode(tank, paper):
+    """``jax.jacfwd`` of ``propagate(..., linearization="sigma")`` (NaN before the rule
+    above) equals ``jax.jacrev`` and central differences."""
+    total = float(paper.total_duration)
+
+    def moments(vel):
+        out = uj.propagate(tank, uj.Plan(vel, paper.durations),
+                           jnp.array([0.6 * total, total]), linearization="sigma")
+        return jnp.concatenate([out.mean.ravel(), out.cov.ravel()])
+
+    x = jnp.asarray(paper.velocities)
+    fwd, rev = jax.jacfwd(moments)(x), jax.jacrev(moments)(x)
+    assert bool(jnp.all(jnp.isfinite(fwd)))
+    np.testing.assert_allclose(fwd, rev, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(rev))))
+    d = jnp.asarray(np.random.default_rng(1).normal(size=x.shape)) * jnp.array([1.0, 0.0, 1.0])
+    h = 1e-6
+    fd = (moments(x + h * d) - moments(x - h * d)) / (2 * h)
+    np.testing.assert_allclose(jnp.tensordot(fwd, d, 2), fd, rtol=1e-5,
+                               atol=1e-7 * float(jnp.max(jnp.abs(fd))))
+
+
 def test_sigma_points_match_their_moment_odes_integrated_independently(tank, paper):
     """``linearization="sigma"`` against solve_ivp on ṁ = F(m), Σ̇ = ĀΣ + ΣĀᵀ + W with Ā
     the numpy average of central-difference Jacobians over the unscented points of Σ;

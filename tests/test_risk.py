@@ -423,7 +423,10 @@ def test_forward_mode_derivatives_equal_reverse_mode(tank, paper):
 @pytest.mark.slow
 def test_sigma_linearization_gradient_is_finite_and_matches_differences(tank, paper):
     """``linearization="sigma"`` (sigma points from ``eigh`` of a covariance that starts
-    at zero, where forward mode's derivative is NaN) is differentiated by reverse mode."""
+    at zero, where ``eigh``'s own derivative rule gave NaN in forward mode) against
+    central differences, by the rule's forward mode and by reverse mode."""
+    import uncertainty_jax._risk as risk
+
     obs = [lib(WALL), uj.Circle([4.7, 1.0], 0.2)]
     dur = jnp.asarray([10.02, 9.97, 10.01])
 
@@ -433,6 +436,12 @@ def test_sigma_linearization_gradient_is_finite_and_matches_differences(tank, pa
 
     g = np.asarray(jax.grad(f)(paper.velocities))
     assert np.all(np.isfinite(g))
+    saved = risk.MAX_FORWARD_INPUTS
+    try:
+        risk.MAX_FORWARD_INPUTS = 0
+        np.testing.assert_allclose(jax.grad(f)(paper.velocities), g, rtol=1e-9, atol=1e-12)
+    finally:
+        risk.MAX_FORWARD_INPUTS = saved
     d = np.array([[1.0, 0.0, 0.5], [-0.5, 0.0, 1.0], [0.3, 0.0, -0.2]])
     h = 1e-5
     fd = float(f(paper.velocities + h * d) - f(paper.velocities - h * d)) / (2 * h)

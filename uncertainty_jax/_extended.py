@@ -241,10 +241,50 @@ def sigma_points(mean, cov):
     the principal axes ``(λ_i, v_i)`` of ``cov``. (Any square root gives a rule exact
     for cubic drifts; for drag ``|v|v`` the principal axes measured closest to Monte
     Carlo on :func:`otter`, a Cholesky factor up to twice as far.)"""
-    n = mean.shape[-1]
-    lam, vec = jnp.linalg.eigh(0.5 * (cov + cov.T))
-    root = (vec * jnp.sqrt(n * jnp.maximum(lam, 0.0))).T  # rows: √(n λ_i) v_i
+    root = principal_root(0.5 * (cov + cov.T))
     return jnp.concatenate([mean + root, mean - root])
+
+
+@jax.custom_jvp
+def principal_root(cov):
+    """Rows ``√(n λ_i) v_i``, the principal axes of a symmetric PSD ``cov`` (n, n)
+    scaled by the square roots of ``n`` times their eigenvalues.
+
+    Its derivative is the first-order perturbation of the eigenpairs,
+    ``dλ_i = v_iᵀ dΣ v_i`` and ``dv_i = Σ_{j≠i} v_j (v_jᵀ dΣ v_i)/(λ_i − λ_j)``, except
+    where it does not exist: pairs of (all but) equal eigenvalues, whose axes ``eigh``
+    chooses arbitrarily, are held fixed (their terms left out), and an axis of zero
+    eigenvalue keeps zero length to first order. ``jax.numpy.linalg.eigh``'s own rule
+    divides by the gaps there, and at the plan's start (``Σ = 0``, all eigenvalues
+    equal) forward mode gave ``0 · ∞ = NaN`` everywhere after. Both exceptions are exact
+    for a zero tangent, which is what the start's covariance has unless the initial
+    covariance itself is differentiated.
+    """
+    return _principal_root(cov)[0]
+
+
+def _principal_root(cov):
+    n = cov.shape[-1]
+    lam, vec = jnp.linalg.eigh(cov)
+    lam = jnp.maximum(lam, 0.0)
+    length = jnp.sqrt(n * lam)
+    return mt(vec * length), (lam, vec, length)
+
+
+@principal_root.defjvp
+def _principal_root_jvp(primals, tangents):
+    (cov,), (dcov,) = primals, tangents
+    n = cov.shape[-1]
+    root, (lam, vec, length) = _principal_root(cov)
+    resolved = 64 * jnp.finfo(cov.dtype).eps * jnp.max(lam) + jnp.finfo(cov.dtype).tiny
+    d = mm(mt(vec), mm(dcov, vec))  # vᵢᵀ dΣ vⱼ
+    gap = lam[None, :] - lam[:, None]  # [j, i]: λ_i − λ_j
+    apart = jnp.abs(gap) > resolved
+    dvec = mm(vec, jnp.where(apart, d / jnp.where(apart, gap, 1.0), 0.0))
+    positive = lam > resolved
+    dlength = jnp.where(positive, n * jnp.diagonal(d) / (2.0 * jnp.where(positive, length,
+                                                                           1.0)), 0.0)
+    return root, mt(dvec * length + vec * dlength)
 
 
 def flow_cov(ph, b_t, qh, cov):

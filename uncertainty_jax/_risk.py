@@ -281,11 +281,8 @@ def _pass_jvp(options, primals, tangents):
         value = _pass_value(*primals, options)
         return value, jnp.zeros_like(value)
     size = math.prod(batch)
-    # ``"sigma"`` takes reverse mode: its sigma points come from ``eigh`` of the
-    # covariance, whose forward-mode derivative at the start (Σ = 0, all eigenvalues
-    # equal) is 0·∞ = NaN.
     method = ("forward" if size <= FORWARD_MAX_PLANS and count <= MAX_FORWARD_INPUTS
-              and kw["linearization"] != "sigma" else "reverse")
+              else "reverse")
     value, grad = pass_gradient_batched(*primals, live=live, method=method, **kw)
     dtype = kw["dtype"]
     parts = []
