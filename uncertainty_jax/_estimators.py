@@ -50,8 +50,8 @@ path itself has hit the wall.
 
 **One program for all the obstacles of a kind.** The walls of a list are evaluated
 together (``vmap`` over their stacked ends), and so are the regions: all their edges in
-one call of the crossing rate, summed per region by a static mask (:class:`Regions`,
-:func:`group_obstacles`). A program's size, and its compile time, then grow little with
+one call of the crossing rate, grouped by vertex count and summed per region
+(:class:`Regions`, :func:`group_obstacles`). A program's size, and its compile time, then grow little with
 the number of obstacles (``benchmarks/README.md``).
 
 A new estimator subclasses :class:`Estimator` and is added to :data:`ESTIMATORS`.
@@ -65,7 +65,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ._batching import vmap_rows
 from ._crossings import (LOCKED, RESOLVED, edge_rates, log_beyond_lines, log_exit_bound,
@@ -211,53 +210,54 @@ def check_estimator(estimator) -> str:
 
 class Regions(NamedTuple):
     """The regions of an obstacle list, stacked so that each computation is traced once
-    for all of them (a program's size, and its compile time, then do not grow with the
-    number of regions): every edge, and the vertices grouped by their count."""
+    for all of them (a program's size, and its compile time, then grow little with the
+    number of regions), grouped by their vertex count V: for each count, the regions'
+    vertices (R_V, V, 2); and every edge, group by group, region by region."""
 
-    edges: tuple              # (a, u, n, length): every region's edges, (E, 2) or (E,)
-    owner: np.ndarray         # (R, E) bool, static: the edges of each region
-    vertices: tuple           # per vertex count V: (R_V, V, 2), CCW
-    order: np.ndarray         # the regions' places in ``vertices`` order, static
+    edges: tuple      # (a, u, n, length): (E, 2) or (E,), E = Σ R_V·V
+    vertices: tuple   # per vertex count: (R_V, V, 2), CCW
 
     def sum_log(self, x, over_time):
-        """Per region, ``log Σ exp(x)`` over its edges, ``x`` (E, K) per edge and time:
-        (R,) summed over the times too (``over_time``), else (R, K)."""
-        axes = (-2, -1) if over_time else (-2,)
-        if self.owner.shape[0] == 1:
-            return jax.scipy.special.logsumexp(x, axis=axes)[None]
-        mask = jnp.asarray(self.owner)[:, :, None]
-        return jax.scipy.special.logsumexp(jnp.where(mask, x[None], -jnp.inf), axis=axes)
+        """Per region, ``log Σ exp(x)`` over its edges, ``x`` (E, K) per edge (in the
+        order of ``edges``) and time: (R,) summed over the times too (``over_time``),
+        else (R, K). The regions come in group order (the estimators only sum, multiply
+        or take the least of their results)."""
+        out, start = [], 0
+        for verts in self.vertices:
+            r, v = verts.shape[:2]
+            part = x[start:start + r * v].reshape((r, v) + x.shape[1:])
+            out.append(jax.scipy.special.logsumexp(part, axis=(1, 2) if over_time else 1))
+            start += r * v
+        return jnp.concatenate(out)
 
     def probability(self, m, p):
         """:func:`._crossings.region_probability` of every region at every time of
-        ``m`` (K, 2), ``p`` (K, 2, 2): ``(q, log P(outside))``, (R, K) each."""
+        ``m`` (K, 2), ``p`` (K, 2, 2): ``(q, log P(outside))``, (R, K) each, in group
+        order."""
         def one(verts):
             return region_probability(m, p, jnp.broadcast_to(verts, m.shape[:1] + verts.shape))
 
         parts = [vmap_rows(one)(v) for v in self.vertices]
-        q = jnp.concatenate([x for x, _ in parts])[self.order]
-        lo = jnp.concatenate([x for _, x in parts])[self.order]
-        return q, lo
+        return (jnp.concatenate([x for x, _ in parts]),
+                jnp.concatenate([x for _, x in parts]))
 
 
 def group_obstacles(obstacles):
     """``(walls, regions)``: the walls' ``(a, u, n, length)`` stacked along a leading
-    axis (or None), and the regions as :class:`Regions` (or None), each in list order."""
+    axis (or None), and the regions as :class:`Regions` (or None)."""
     walls = [tuple(x[0] for x in edges(ob)) for ob in obstacles if not ob.closed]
     walls = tuple(jnp.stack(x) for x in zip(*walls)) if walls else None
     closed = [ob for ob in obstacles if ob.closed]
     if not closed:
         return walls, None
-    parts = [edges(ob) for ob in closed]
-    counts = [x[0].shape[0] for x in parts]
-    owner = np.repeat(np.eye(len(closed), dtype=bool), counts, axis=1)
     boundaries = [ob.boundary() for ob in closed]
-    sizes = sorted(set(counts))
-    vertices = tuple(jnp.stack([b for b, c in zip(boundaries, counts) if c == v])
-                     for v in sizes)
-    placed = [i for v in sizes for i, c in enumerate(counts) if c == v]
-    return walls, Regions(tuple(jnp.concatenate(x) for x in zip(*parts)), owner, vertices,
-                          np.argsort(placed))
+    # Grouped by vertex count, stably: each group's edges are then one (R_V·V)-block.
+    order = sorted(range(len(closed)), key=lambda i: boundaries[i].shape[0])
+    parts = [edges(closed[i]) for i in order]
+    counts = sorted({b.shape[0] for b in boundaries})
+    vertices = tuple(jnp.stack([boundaries[i] for i in order if boundaries[i].shape[0] == v])
+                     for v in counts)
+    return walls, Regions(tuple(jnp.concatenate(x) for x in zip(*parts)), vertices)
 
 
 def _combine_regions(q, lo):
