@@ -273,9 +273,10 @@ def _pass_jvp(options, primals, tangents):
     m = primals[1].shape[-2]
     # The numbers of one plan in each leaf: the vehicle's own (past its batch axes) and
     # the plan's rows; the obstacles are shared.
-    tails = ([x.shape[core:] for x in jax.tree.leaves(vehicle)]
+    # (``np.shape``: a vehicle's parameters may be Python numbers.)
+    tails = ([np.shape(x)[core:] for x in jax.tree.leaves(vehicle)]
              + [(m, 3), (m,), (6,), (6, 6)]
-             + [x.shape for x in jax.tree.leaves(primals[5])])
+             + [np.shape(x) for x in jax.tree.leaves(primals[5])])
     count = sum(math.prod(t) for t, flag in zip(tails, live) if flag)
     if count == 0:
         value = _pass_value(*primals, options)
@@ -289,7 +290,7 @@ def _pass_jvp(options, primals, tangents):
     leaves, tree = jax.tree.flatten(primals)
     for leaf, t, tail, flag in zip(leaves, tree.flatten_up_to(tangents), tails, live):
         if flag:
-            shared = leaf.ndim == len(tail)  # no batch axes of its own
+            shared = np.ndim(leaf) == len(tail)  # no batch axes of its own
             full = tail if shared else batch + tail
             t = jnp.broadcast_to(jnp.asarray(t, dtype), full).reshape((-1,))
             parts.append(jnp.broadcast_to(t, (size, t.shape[0])) if shared
