@@ -141,6 +141,13 @@ def test_obstacle_lists_combine_as_their_members(tank, paper):
     for obs in (SPREAD, SPREAD[::-1]):
         np.testing.assert_allclose(float(uj.pass_probability_from_moments(mom, paper, obs)),
                                    np.prod(single), rtol=1e-13)
+    # Other obstacles of the same kinds and shapes reuse the compiled program.
+    from uncertainty_jax._risk import _risk_one_jit
+
+    programs = _risk_one_jit._cache_size()
+    moved = jax.tree.map(lambda x: x + 0.05, SPREAD)
+    assert float(uj.pass_probability_from_moments(mom, paper, moved)) != np.prod(single)
+    assert _risk_one_jit._cache_size() == programs
     regions = [ob for ob in SPREAD if ob.closed]
     fail = [1.0 - float(uj.pass_probability_from_moments(mom, paper, [ob], estimator="union"))
             for ob in regions]
