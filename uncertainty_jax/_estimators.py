@@ -51,8 +51,8 @@ path itself has hit the wall.
 **One program for all the obstacles of a kind.** The walls of a list are evaluated
 together (``vmap`` over their stacked ends), and so are the regions: all their edges in
 one call of the crossing rate, grouped by vertex count and summed per region
-(:class:`Regions`, :func:`group_obstacles`). A program's size, and its compile time, then grow little with
-the number of obstacles (``benchmarks/README.md``).
+(:class:`Regions`, :func:`group_obstacles`). A program's size, and its compile time,
+then grow little with the number of obstacles (``benchmarks/README.md``).
 
 A new estimator subclasses :class:`Estimator` and is added to :data:`ESTIMATORS`.
 """
@@ -97,7 +97,8 @@ class Crossings(Estimator):
         m_pos, p_pos = m[:, :2], p[:, :2, :2]
         walls, regions = group_obstacles(obstacles)
         log_w = jnp.log(weights)
-        log_nu, capping = [], []  # per obstacle (walls, then regions); per time
+        log_nu = []   # log ν per obstacle, walls then regions
+        capping = []  # the worst instant's log P(outside), per kind of obstacle
         if walls is not None:
             def wall(a, u, n, length):
                 verts, mode = wall_region(m, p, a, u, n, length)
@@ -112,7 +113,7 @@ class Crossings(Estimator):
         q0 = jnp.zeros((), m.dtype)
         if regions is not None:
             # Every region's edges in one program: crossings counted inwards, and the
-            # exit bound's terms, then summed per region (``regions.owner``).
+            # exit bound's terms, then summed per region (``regions.sum_log``).
             a, u, n, length = regions.edges
             k, e = m.shape[0], a.shape[0]
             rates = edge_rates(m, p, a, jnp.broadcast_to(u[:, None], (e, k, 2)),
