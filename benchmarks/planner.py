@@ -5,10 +5,13 @@ many unique plans in one call, and the chunked path for batches past memory.
   maneuvers, final-time moments. ``ManeuverLibrary.propagate`` (compositions only)
   against ``propagate`` on the equivalent plans, in the same run.
 - Library risk: ``ManeuverLibrary.pass_probability`` (step tables computed once per
-  trim) against ``pass_probability`` on the equivalent plans, interleaved in one run:
-  the 9-trim library of the README (5 s each, all 9³ sequences; the same grid, so the
-  results agree to the discretisation's rounding) and the 20 random trims above
-  (durations 2-12 s, 1000 sampled sequences; the grids differ).
+  trim, each distinct prefix of the sequences scored once) against the same sequences
+  scored each alone from the same tables (the library's path before prefix sharing)
+  and against ``pass_probability`` on the equivalent plans, interleaved in one run: the
+  9-trim library of the README (5 s each, all 9³ sequences; the same grid, so the
+  results agree to the discretisation's rounding), the 20 random trims above
+  (durations 2-12 s, 1000 sampled sequences; the grids differ) and a deep one (3 trims
+  of 4 s, all 3⁶ sequences of 6).
 - Risk: ``pass_probability`` of random unique 3-maneuver plans against a wall and a
   square, one call.
 - Chunked: the same for a large batch in chunks of 4096 plans, with its progress bar;
@@ -17,6 +20,7 @@ many unique plans in one call, and the chunked path for batches past memory.
     python benchmarks/planner.py                 # writes results/planner.json
     python benchmarks/planner.py --chunked 1000000
     python benchmarks/planner.py --quick
+    python benchmarks/planner.py --library-risk-only   # results/planner_library_risk.json
 """
 
 from __future__ import annotations
@@ -46,6 +50,9 @@ def main(argv=None):
                         help="plans for the chunked risk path")
     parser.add_argument("--only-chunked", action="store_true",
                         help="run only the chunked path (so that peak RSS is its own)")
+    parser.add_argument("--library-risk-only", action="store_true",
+                        help="run only the library-risk rows (writes "
+                             "results/planner_library_risk.json)")
     parser.add_argument("--out", default=os.path.join(HERE, "results", "planner.json"))
     args = parser.parse_args(argv)
     trims, risk_n, chunked_n = (5, 64, 300) if args.quick else (20, args.risk, args.chunked)
@@ -64,6 +71,11 @@ def main(argv=None):
     rng = np.random.default_rng(0)
     vel, dur = random_plans(rng, trims, m=1)
     library = uj.ManeuverLibrary(vehicle, vel[:, 0], dur[:, 0])
+    if args.library_risk_only:
+        rows = library_risk(uj, jax, vehicle, obstacles, library, args.quick)
+        path = os.path.join(HERE, "results", "planner_library_risk.json")
+        return write_json(path, {"environment": environment(np.float64),
+                                 "library_risk": rows})
     seqs = jnp.asarray(library.enumerate(3))
     plans = library.plan(seqs)
     ends = plans.total_duration[:, None]
@@ -103,18 +115,24 @@ def main(argv=None):
 
 
 def library_risk(uj, jax, vehicle, obstacles, random_library, quick):
-    """``ManeuverLibrary.pass_probability`` against ``pass_probability`` on the same
-    sequences' plans: medians of interleaved calls after one warm-up call each."""
+    """``ManeuverLibrary.pass_probability`` (the sequences' distinct prefixes scored once
+    each) against the same sequences scored each alone from the same step tables
+    (``_library_risk.library_pass``, the library's path before prefix sharing) and
+    against ``pass_probability`` on their plans: medians of interleaved calls after one
+    warm-up call each."""
     trims = np.array([[u, 0.0, r] for u in (0.2, 0.3, 0.4) for r in (-0.25, 0.0, 0.25)])
     readme = uj.ManeuverLibrary(vehicle, trims, np.full(9, 5.0))
+    deep = uj.ManeuverLibrary(vehicle, trims[3:6] * [1.0, 0.0, 0.6], np.full(3, 4.0))
     cases = [("readme", readme, readme.enumerate(2 if quick else 3)),
              ("random", random_library,
-              np.asarray(random_library.sample(jax.random.key(5), 16 if quick else 1000, 3)))]
+              np.asarray(random_library.sample(jax.random.key(5), 16 if quick else 1000, 3))),
+             ("deep", deep, deep.enumerate(3 if quick else 6))]
     repeat = 1 if quick else 5
     rows = {}
     for name, lib, seqs in cases:
         plans = lib.plan(seqs)
         calls = {"library": lambda: lib.pass_probability(seqs, obstacles),
+                 "alone": lambda: each_alone(lib, seqs, obstacles),
                  "plans": lambda: uj.pass_probability(vehicle, plans, obstacles)}
         first, runs, out = {}, {k: [] for k in calls}, {}
         for key, fn in calls.items():
@@ -128,19 +146,43 @@ def library_risk(uj, jax, vehicle, obstacles, random_library, quick):
                 runs[key].append(time.perf_counter() - start)
         med = {k: float(np.median(v)) for k, v in runs.items()}
         n = int(seqs.shape[0])
-        rows[name] = {"sequences": n, "library_us_per_plan": med["library"] / n * 1e6,
+        rows[name] = {"sequences": n, "maneuvers": int(seqs.shape[1]),
+                      "library_us_per_plan": med["library"] / n * 1e6,
+                      "alone_us_per_plan": med["alone"] / n * 1e6,
                       "plans_us_per_plan": med["plans"] / n * 1e6,
                       "speedup": med["plans"] / med["library"],
+                      "speedup_over_alone": med["alone"] / med["library"],
                       "first_call_library_seconds": first["library"],
+                      "first_call_alone_seconds": first["alone"],
                       "first_call_plans_seconds": first["plans"],
                       "max_abs_diff": float(np.nanmax(np.abs(out["library"] - out["plans"]))),
+                      "max_abs_diff_alone": float(np.nanmax(np.abs(out["library"]
+                                                                   - out["alone"]))),
                       "finite": bool(np.all(np.isfinite(out["library"])))}
         r = rows[name]
-        print(f"library risk ({name}, {n} sequences): library {r['library_us_per_plan']:.0f} "
-              f"µs/plan, plans {r['plans_us_per_plan']:.0f} µs/plan: {r['speedup']:.2f}x; "
-              f"max |diff| {r['max_abs_diff']:.1e}; first calls {first['library']:.1f} / "
-              f"{first['plans']:.1f} s")
+        print(f"library risk ({name}, {n} sequences of {seqs.shape[1]}): library "
+              f"{r['library_us_per_plan']:.0f} µs/plan, each alone "
+              f"{r['alone_us_per_plan']:.0f}, plans {r['plans_us_per_plan']:.0f}: "
+              f"{r['speedup']:.2f}x the plans, {r['speedup_over_alone']:.2f}x alone; "
+              f"max |diff| {r['max_abs_diff']:.1e} (alone {r['max_abs_diff_alone']:.1e}); "
+              f"first calls {first['library']:.1f} / {first['alone']:.1f} / "
+              f"{first['plans']:.1f} s", flush=True)
     return rows
+
+
+def each_alone(library, seqs, obstacles):
+    """The library's sequences scored each alone from its step tables (the scan over all
+    of a sequence's steps, ``_library_risk.library_pass``), 301 times."""
+    import jax.numpy as jnp
+
+    from uncertainty_jax._library_risk import library_pass, steps_per_maneuver
+    from uncertainty_jax._obstacles import cast_obstacles
+
+    tables = library._tables[steps_per_maneuver(301, seqs.shape[-1])]
+    return library_pass(library.vehicle, tables, jnp.asarray(library.velocities),
+                        jnp.asarray(seqs), jnp.zeros(6), jnp.zeros((6, 6)),
+                        cast_obstacles(obstacles, jnp.float64), estimator="rice",
+                        log_failure=False, linearization="mean")
 
 
 def chunked(uj, vehicle, obstacles, n, out_path):

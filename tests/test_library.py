@@ -125,6 +125,58 @@ def test_pass_probability_from_step_tables_equals_propagate_on_its_grid(tank, un
     assert len(uneven._tables) == 1
 
 
+def _each_alone(library, seqs, obstacles, num_times, **kw):
+    """Each sequence scored on its own: the scan over all its steps and the estimator on
+    its whole grid (``_library_risk.library_pass``), not through its prefixes."""
+    from uncertainty_jax._library_risk import library_pass, steps_per_maneuver
+    from uncertainty_jax._obstacles import cast_obstacles
+
+    library.pass_probability(seqs[:1], obstacles, num_times=num_times)  # the tables
+    tables = library._tables[steps_per_maneuver(num_times, seqs.shape[-1])]
+    mean0 = jnp.asarray(kw.pop("initial_mean", np.zeros(6)), jnp.float64)
+    cov0 = jnp.asarray(kw.pop("initial_cov", np.zeros((6, 6))), jnp.float64)
+    kw = dict(dict(estimator="rice", log_failure=False, linearization="mean"), **kw)
+    return np.asarray(library_pass(library.vehicle, tables, jnp.asarray(library.velocities),
+                                   jnp.asarray(seqs), mean0, cov0,
+                                   cast_obstacles(obstacles, jnp.float64), **kw))
+
+
+@pytest.mark.parametrize("estimator,linearization,log_failure", [
+    ("rice", "mean", False),
+    pytest.param("rice", "reference", True, marks=pytest.mark.slow),
+    pytest.param("poisson", "mean", True, marks=pytest.mark.slow),
+    pytest.param("marginal", "sigma", False, marks=pytest.mark.slow),
+    pytest.param("union", "mean", False, marks=pytest.mark.slow)])
+def test_pass_probability_through_shared_prefixes_equals_each_sequence_alone(
+        tank, uneven, estimator, linearization, log_failure):
+    # The library scores the distinct prefixes of its sequences once each
+    # (_library_risk.tree_pass): in any order, with repeats, and a start of its own.
+    rng = np.random.default_rng(7)
+    seqs = np.concatenate([uneven.enumerate(3)[rng.permutation(64)[:40]],
+                           np.array([[1, 1, 1], [1, 1, 1], [3, 0, 2]])])
+    obstacles = OBSTACLES + [uj.Circle([1.2, 1.6], 0.3)]
+    kw = dict(estimator=estimator, linearization=linearization, log_failure=log_failure,
+              initial_mean=np.array([0.01, 0.0, 0.0, -0.05, 0.04, 0.02]),
+              initial_cov=1e-4 * np.eye(6))
+    got = np.asarray(uneven.pass_probability(seqs, obstacles, num_times=61, **kw))
+    want = _each_alone(uneven, seqs, obstacles, 61, **kw)
+    assert np.all(np.isfinite(want)) and np.ptp(want) > 0.1, want  # the obstacles count
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+    # An odd number of steps per maneuver (21) pairs the extended steps within each
+    # maneuver (across maneuver ends for the sequence alone): equal to second order in
+    # the step. Measured 4·10⁻⁴ at most, where this coarse grid's own error is 0.026
+    # (0.0638 and 0.0642 against 0.0382 at 1201 times).
+    if linearization != "reference":
+        odd = np.asarray(uneven.pass_probability(seqs, obstacles, num_times=64, **kw))
+        np.testing.assert_allclose(odd, _each_alone(uneven, seqs, obstacles, 64, **kw),
+                                   atol=1e-3)
+    # Invalid moments (a mean heading error past π/2 at the start) give NaN, as alone.
+    bad = dict(kw, initial_mean=np.array([0.0, 0.0, 0.0, 0.0, 0.0, 2.0]))
+    if linearization != "reference":
+        assert np.all(np.isnan(np.asarray(uneven.pass_probability(seqs[:3], obstacles,
+                                                                  num_times=61, **bad))))
+
+
 @pytest.mark.slow
 def test_pass_probability_equal_durations_is_the_plans_grid(tank):
     # With equal durations the library's grid is linspace(0, T, num_times): the same as

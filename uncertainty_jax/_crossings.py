@@ -193,9 +193,26 @@ FREE, PENDING, LOCKED = 0, 1, 2  # segment_side modes
 
 def segment_side(m, p, a, u, n, length):
     """The side of a segment that crossings are counted *away* from (+1: the normal's
-    side), and where the mean path has hit it; per time, not differentiated.
+    side), and where the mean path has hit it; per time, not differentiated
+    (:func:`side_inputs`, then :func:`side_machine`)."""
+    return side_machine(*side_inputs(m, p, a, u, n, length))
 
-    A state machine along the mean path ``μ_s`` (signed distance to the line):
+
+def side_inputs(m, p, a, u, n, length):
+    """What :func:`side_machine` reads at each time: the sign of the mean's signed
+    distance ``μ_s`` to the segment's line, whether it is clear of it (``|μ_s| >= 3σ``),
+    and whether the mean is beyond the span's ends: (K,) each."""
+    rel = m[:, :2] - a
+    s = jnp.sum(rel * n, -1)
+    tau = jnp.sum(rel * u, -1)
+    sigma = jnp.sqrt(jnp.sum(mv(p[:, :2, :2], n) * n, -1))
+    return jnp.where(s >= 0, 1.0, -1.0).astype(m.dtype), jnp.abs(s) >= 3.0 * sigma, \
+        (tau < 0) | (tau > length)
+
+
+def side_machine(sign, clear, outside):
+    """The side and mode of :func:`segment_side` along the mean path, from
+    :func:`side_inputs`. A state machine over the times:
 
     - free: the side is the mean's side;
     - when the mean crosses the line outside the span (around an end), the old side is
@@ -205,14 +222,6 @@ def segment_side(m, p, a, u, n, length):
       kept, and the segment's region counts for the worst-instant cap (locked), until
       the mean comes back.
     """
-    rel = m[:, :2] - a
-    s = jnp.sum(rel * n, -1)
-    tau = jnp.sum(rel * u, -1)
-    sigma = jnp.sqrt(jnp.sum(mv(p[:, :2, :2], n) * n, -1))
-    clear = jnp.abs(s) >= 3.0 * sigma
-    sign = jnp.where(s >= 0, 1.0, -1.0)
-    outside = (tau < 0) | (tau > length)
-
     def step(carry, x):
         side, mode, prev = carry
         sign_k, clear_k, outside_k = x
@@ -228,18 +237,14 @@ def segment_side(m, p, a, u, n, length):
 
     init = (sign[0], jnp.asarray(FREE), sign[0])
     _, (side, mode) = jax.lax.scan(step, init, (sign, clear, outside))
-    return jax.lax.stop_gradient(side.astype(m.dtype)), mode
+    return jax.lax.stop_gradient(side), mode
 
 
-def segment_first_crossings(m, p, a, u, n, length, weights):
-    """log of the per-time rate of first touches of a wall, by a balance of the paths
-    that have touched nothing on either side of its line (per time, (K,)).
-
-    ``U±`` (untouched, on the ± side) change by the crossings of the line: through the
-    wall (a touch: removed) or around its ends (a change of side). Of the paths that
-    cross at a time, the untouched share is taken as ``U±/S±`` with ``S± = P(s ≷ 0)``
-    (mixing within a side). Returns ``log(first touches_k / w_k)``.
-    """
+def segment_terms(m, p, a, u, n, length):
+    """The per-time inputs of :func:`segment_first_crossings`: ``(rates (K, 6), s_plus,
+    s_minus (K,))``, the log Rice intensities of crossings through the wall and through
+    its line before and after it, each in both directions (span ±, before ±, after ±),
+    and ``S± = P(s ≷ 0)``."""
     k = m.shape[0]
     dtype = m.dtype
     reach = 1e6 * (length + 1.0)
@@ -248,14 +253,27 @@ def segment_first_crossings(m, p, a, u, n, length, weights):
     lengths = jnp.stack([length, reach, reach])
     kappas = jnp.broadcast_to(jnp.asarray([1.0, -1.0], dtype), (3, k, 2))
     rates = edge_rates(m, p, starts, jnp.broadcast_to(u, (3, k, 2)),
-                        jnp.broadcast_to(n, (3, k, 2)), lengths, kappas)  # (3, K, 2)
-    rates = jnp.moveaxis(rates, -1, 1).reshape(6, k)  # span ±, before ±, after ±
-    h = jnp.exp(rates + jnp.log(weights))
-    span_up, span_down = h[0], h[1]        # − → + and + → − through the wall
-    out_up, out_down = h[2] + h[4], h[3] + h[5]
+                       jnp.broadcast_to(n, (3, k, 2)), lengths, kappas)  # (3, K, 2)
+    rates = jnp.moveaxis(rates, 0, 1).reshape(k, 6)  # span ±, before ±, after ±
     s_mean = jnp.sum((m[:, :2] - a) * n, -1)
     sigma = jnp.sqrt(jnp.sum(mv(p[:, :2, :2], n) * n, -1))
-    s_plus, s_minus = ndtr(s_mean / sigma), ndtr(-s_mean / sigma)
+    return rates, ndtr(s_mean / sigma), ndtr(-s_mean / sigma)
+
+
+def segment_first_crossings(rates, s_plus, s_minus, weights):
+    """log of the per-time rate of first touches of a wall, by a balance of the paths
+    that have touched nothing on either side of its line (per time, (K,)), from
+    :func:`segment_terms`.
+
+    ``U±`` (untouched, on the ± side) change by the crossings of the line: through the
+    wall (a touch: removed) or around its ends (a change of side). Of the paths that
+    cross at a time, the untouched share is taken as ``U±/S±`` with ``S± = P(s ≷ 0)``
+    (mixing within a side). Returns ``log(first touches_k / w_k)``.
+    """
+    dtype = rates.dtype
+    h = jnp.exp(rates + jnp.log(weights)[:, None]).T
+    span_up, span_down = h[0], h[1]        # − → + and + → − through the wall
+    out_up, out_down = h[2] + h[4], h[3] + h[5]
     tiny = jnp.finfo(dtype).tiny
 
     def share(untouched, side):
@@ -289,7 +307,7 @@ def segment_first_crossings(m, p, a, u, n, length, weights):
     # In log space, so that a far wall's tiny rates stay exact (log_failure).
     log_r_plus = jnp.log(jnp.maximum(r_plus, tiny))
     log_r_minus = jnp.log(jnp.maximum(r_minus, tiny))
-    return jnp.logaddexp(log_r_plus + rates[1], log_r_minus + rates[0])
+    return jnp.logaddexp(log_r_plus + rates[:, 1], log_r_minus + rates[:, 0])
 
 
 def edge_rates(m, p, a, u, n, length, kappa):
@@ -304,10 +322,15 @@ def wall_region(m, p, a, u, n, length):
     cap: the square behind it (side = its length) as seen from the side
     :func:`segment_side` follows, (K, 4, 2) CCW; with that function's modes (K,)."""
     side, mode = segment_side(m, p, a, u, n, length)
-    back = -side[:, None] * length * n
+    plus, minus = wall_squares(a, u, n, length)
+    return jnp.where((side > 0)[:, None, None], plus, minus), mode
+
+
+def wall_squares(a, u, n, length):
+    """The squares behind a wall seen from its normal's side (+1) and from the other
+    (−1): (4, 2) each, CCW."""
     end = a + length * u
-    corners = [jnp.broadcast_to(a, back.shape), a + back, end + back,
-               jnp.broadcast_to(end, back.shape)]
-    plus = jnp.stack(corners, -2)
-    minus = jnp.stack([corners[0], corners[3], corners[2], corners[1]], -2)
-    return jnp.where((side > 0)[:, None, None], plus, minus), mode  # CCW either way
+    back = -length * n
+    plus = jnp.stack([a, a + back, end + back, end])
+    minus = jnp.stack([a, end, end - back, a - back])
+    return plus, minus

@@ -68,7 +68,8 @@ import jax.numpy as jnp
 
 from ._batching import vmap_rows
 from ._crossings import (LOCKED, RESOLVED, edge_rates, log_beyond_lines, log_exit_bound,
-                         region_probability, segment_first_crossings, wall_region)
+                         region_probability, segment_first_crossings, segment_terms,
+                         side_inputs, side_machine, wall_region, wall_squares)
 from ._obstacles import edges
 from ._special import log1mexp
 
@@ -77,53 +78,110 @@ class Estimator(abc.ABC):
     """``estimator(m, p, weights, obstacles, log_failure)``: ``P_pass`` of one plan, or
     ``log(1 − P_pass)``, from the moments of ``(p, ṗ)`` on its time grid (see the module
     docstring). Instances are stateless and hashable (they are looked up by name inside
-    compiled programs)."""
+    compiled programs).
 
-    @abc.abstractmethod
+    An estimator is split in two, so that plans that share a beginning can share its
+    work (:mod:`._library_risk`): :meth:`per_time`, what each instant alone gives
+    (arrays with the times on their leading axis, so that the instants of several
+    pieces of a plan are concatenated along it), and :meth:`per_path`, which combines
+    them along one plan. The default split keeps ``m`` and ``p`` as they are and does
+    all the work per path."""
+
     def __call__(self, m, p, weights, obstacles, log_failure):
         """``m`` (K, 4), ``p`` (K, 4, 4), ``weights`` (K,), ``obstacles`` (list of
         :class:`Obstacle`), ``log_failure`` (static bool) → ()."""
+        groups = group_obstacles(obstacles)
+        return self.per_path(self.per_time(m, p, groups), self.at_start(m[:1], p[:1], groups),
+                             weights, groups, log_failure)
+
+    def per_time(self, m, p, groups):
+        """The instants' own terms, from ``m`` (K, 4), ``p`` (K, 4, 4) and the obstacles
+        as :func:`group_obstacles` gives them: a pytree of (K, ...) arrays."""
+        return m, p
+
+    def at_start(self, m0, p0, groups):
+        """Terms of the first instant alone (``m0`` (1, 4), ``p0`` (1, 4, 4))."""
+        return ()
+
+    def per_path(self, terms, start, weights, groups, log_failure):
+        """The estimate from the instants' terms along the plan, ``weights`` (K,)."""
+        m, p = terms
+        return self.estimate(m, p, weights, groups, log_failure)
+
+    def estimate(self, m, p, weights, groups, log_failure):
+        """The estimate from the moments, for estimators without a split of their own."""
+        raise NotImplementedError
 
 
 class Crossings(Estimator):
     """Rice's expected first crossings per obstacle, combined as mutually exclusive
     crossings (``P_fail = ν``) or, with ``poisson``, as a Poisson stream; capped by the
-    worst instant."""
+    worst instant.
+
+    Per time (:meth:`per_time`): the crossing intensities of every edge, and the terms
+    of the caps; per path (:meth:`per_path`): a wall's side along the mean path and its
+    balance of untouched paths, the time integrals and the caps' least value."""
 
     def __init__(self, poisson: bool = False):
         self.poisson = bool(poisson)
 
-    def __call__(self, m, p, weights, obstacles, log_failure):
+    def per_time(self, m, p, groups):
         m_pos, p_pos = m[:, :2], p[:, :2, :2]
-        walls, regions = group_obstacles(obstacles)
-        log_w = jnp.log(weights)
-        log_nu = []   # log ν per obstacle, walls then regions
-        capping = []  # the worst instant's log P(outside), per kind of obstacle
+        walls, regions = groups
+        out = {}
         if walls is not None:
             def wall(a, u, n, length):
-                verts, mode = wall_region(m, p, a, u, n, length)
-                # Only where the mean path has hit the wall is being behind it a sure
-                # failure.
-                cap = jnp.where(mode == LOCKED, log_exit_bound(m_pos, p_pos, verts), 0.0)
-                return segment_first_crossings(m, p, a, u, n, length, weights), cap
+                rates, s_plus, s_minus = segment_terms(m, p, a, u, n, length)
+                sign, clear, outside = side_inputs(m, p, a, u, n, length)
+                caps = [log_exit_bound(m_pos, p_pos, v)
+                        for v in wall_squares(a, u, n, length)]
+                return rates, s_plus, s_minus, sign, clear, outside, jnp.stack(caps, -1)
 
-            rates, caps = vmap_rows(wall)(*walls)  # (W, K) each
-            log_nu.append(jax.scipy.special.logsumexp(rates + log_w, axis=-1))
-            capping.append(jnp.min(caps))
-        q0 = jnp.zeros((), m.dtype)
+            # (W, K, ...) → (K, W, ...): the times lead.
+            out["walls"] = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1),
+                                        vmap_rows(wall)(*walls))
         if regions is not None:
             # Every region's edges in one program: crossings counted inwards, and the
-            # exit bound's terms, then summed per region (``regions.sum_log``).
+            # exit bound's terms (summed per region in per_path, ``regions.sum_log``).
             a, u, n, length = regions.edges
             k, e = m.shape[0], a.shape[0]
             rates = edge_rates(m, p, a, jnp.broadcast_to(u[:, None], (e, k, 2)),
                                jnp.broadcast_to(n[:, None], (e, k, 2)), length,
                                -jnp.ones((e, k), m.dtype))  # (E, K)
-            log_nu.append(regions.sum_log(rates + log_w, True))
-            beyond = jnp.swapaxes(log_beyond_lines(m_pos, p_pos, a, n), 0, 1)  # (E, K)
-            capping.append(jnp.min(regions.sum_log(beyond, False)))
-            q_start, lo_start = regions.probability(m_pos[:1], p_pos[:1])
-            q0, log_start = _combine_regions(q_start, lo_start)
+            out["regions"] = (rates.T, log_beyond_lines(m_pos, p_pos, a, n))  # (K, E)
+        return out
+
+    def at_start(self, m0, p0, groups):
+        regions = groups[1]
+        if regions is None:
+            return ()
+        return regions.probability(m0[:, :2], p0[:, :2, :2])
+
+    def per_path(self, terms, start, weights, groups, log_failure):
+        walls, regions = groups
+        dtype = weights.dtype
+        log_w = jnp.log(weights)
+        log_nu = []   # log ν per obstacle, walls then regions
+        capping = []  # the worst instant's log P(outside), per kind of obstacle
+        if walls is not None:
+            def wall(rates, s_plus, s_minus, sign, clear, outside, caps):
+                side, mode = side_machine(sign, clear, outside)
+                # Only where the mean path has hit the wall is being behind it a sure
+                # failure.
+                cap = jnp.where(mode == LOCKED, jnp.where(side > 0, caps[:, 0], caps[:, 1]),
+                                0.0)
+                return segment_first_crossings(rates, s_plus, s_minus, weights), cap
+
+            rates, caps = vmap_rows(wall)(*jax.tree.map(lambda x: jnp.moveaxis(x, 1, 0),
+                                                        terms["walls"]))  # (W, K) each
+            log_nu.append(jax.scipy.special.logsumexp(rates + log_w, axis=-1))
+            capping.append(jnp.min(caps))
+        q0 = jnp.zeros((), dtype)
+        if regions is not None:
+            rates, beyond = terms["regions"]
+            log_nu.append(regions.sum_log(rates.T + log_w, True))
+            capping.append(jnp.min(regions.sum_log(beyond.T, False)))
+            q0, log_start = _combine_regions(*start)
         log_nu = jnp.concatenate(log_nu)  # per obstacle
         nu = jnp.exp(log_nu)
         log_pass = -jnp.sum(nu) if self.poisson else jnp.sum(_log_exclusive(nu))
@@ -151,9 +209,9 @@ class Crossings(Estimator):
 class _PerTime(Estimator):
     """Estimators of the instants alone: P(p(t) in some region) per time."""
 
-    def __call__(self, m, p, weights, obstacles, log_failure):
+    def estimate(self, m, p, weights, groups, log_failure):
         m_pos, p_pos = m[:, :2], p[:, :2, :2]
-        walls, regions = group_obstacles(obstacles)
+        walls, regions = groups
         q, lo = [], []  # (obstacles, K) each
         if walls is not None:
             def wall(a, u, n, length):

@@ -310,9 +310,11 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
     return sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, deltas
 
 
-def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistical):
+def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistical,
+                delta0=None):
     """The mean path, covariance and correction ``δ`` after every event of ``sched``
-    (after its jump, if any): (E, 6), (E, 21) packed, (E, 6). ``trims``, ``a0``, ``d``,
+    (after its jump, if any): (E, 6), (E, 21) packed, (E, 6), from ``δ = delta0`` (zero
+    by default) at the start. ``trims``, ``a0``, ``d``,
     ``velocities`` are per maneuver (``sched.idx`` indexes them); ``sched.op_index``
     indexes the operator tables ``sched.phi``, ``sched.q``, ``sched.g``, whose row
     ``sched.idle`` is a step of zero length. Any schedule of this form serves: a plan's
@@ -358,7 +360,8 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
         xs = (jnp.append(xs[0], xs[0][-1]), jnp.append(xs[1], sched.idle),
               jnp.append(xs[2], 0.0), jnp.append(xs[3], False))
     xs = jax.tree.map(lambda v: v.reshape((-1, 2) + v.shape[1:]), xs)
-    _, (means, covs, deltas) = jax.lax.scan(pair, (mean0, cov0, jnp.zeros_like(mean0)), xs)
+    delta0 = jnp.zeros_like(mean0) if delta0 is None else delta0
+    _, (means, covs, deltas) = jax.lax.scan(pair, (mean0, cov0, delta0), xs)
     means = means.reshape((-1, 6))[:events]
     covs = covs.reshape((-1, covs.shape[-1]))[:events]
     deltas = deltas.reshape((-1, 6))[:events]

@@ -26,7 +26,7 @@ import numpy as np
 from . import _checks
 from ._batching import host_squarings, in_chunks
 from ._dynamics import dtype_of, error_dynamics, hurwitz
-from ._library_risk import library_pass, step_tables, steps_per_maneuver
+from ._library_risk import library_pass, step_tables, steps_per_maneuver, tree_pass
 from ._linalg import congruence, mv
 from ._moments import RESULTS, Moments, result_code
 from ._obstacles import cast_obstacles
@@ -170,6 +170,12 @@ class ManeuverLibrary:
           computed on the first call for each ``n`` and kept;
         - ``initial_mean`` (6,) and ``initial_cov`` (6, 6) are shared by all sequences.
 
+        Sequences that begin alike share the work of their common maneuvers: each
+        distinct prefix is propagated, and the estimator's per-time terms taken on it,
+        once (:func:`._library_risk.tree_pass`). Sequences given as a traced array (under
+        ``jax.jit``) are scored each alone, which gives the same values (to rounding
+        where ``n`` is even; to second order in the step where it is odd).
+
         **Returns:** shape ``sequences.shape[:-1]``; NaN where the moments are invalid
         or a trim cannot be held. Differentiable with respect to the obstacles.
         """
@@ -196,14 +202,19 @@ class ManeuverLibrary:
         size = flat.shape[0]
         kwargs = dict(estimator=estimator, log_failure=bool(log_failure),
                       linearization=linearization)
-        if size <= chunk_size or not _checks.is_concrete(flat):
+        if not _checks.is_concrete(flat):  # traced: no prefixes to find on the host
             out = library_pass(self.vehicle, tables, velocities, flat, mean0, cov0,
                                obstacles, **kwargs)
             return out.reshape(batch)
         host = np.asarray(flat)
-        out = in_chunks(size, chunk_size, progress, lambda take: library_pass(
-            self.vehicle, tables, velocities, host[take], mean0, cov0, obstacles, **kwargs),
-            dtype)
+
+        def score(rows):
+            return tree_pass(self.vehicle, tables, velocities, rows, mean0, cov0,
+                             obstacles, **kwargs)
+
+        if size <= chunk_size:
+            return score(host).reshape(batch)
+        out = in_chunks(size, chunk_size, progress, lambda take: score(host[take]), dtype)
         return jnp.asarray(out.reshape(batch))
 
 

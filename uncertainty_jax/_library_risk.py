@@ -20,6 +20,19 @@ The risk grid is the ``M·n + 1`` step ends; the time integral is the trapezoid 
 it (uneven where the trims' durations differ). With equal durations it is the grid of
 :func:`pass_probability` (which then also steps the same times, up to the zero-length
 steps it inserts at maneuver ends).
+
+**Shared prefixes** (:func:`tree_pass`). On this grid a maneuver's moments, and every
+term that the estimator takes from one instant alone (the crossing intensities, the
+caps' exit bounds: :meth:`._estimators.Estimator.per_time`), depend only on the trims
+up to it. So sequences with a common beginning share that work: the distinct prefixes
+of the sequences form a tree (:func:`prefix_tree`), each node one maneuver continued
+from its parent's end state, and each sequence then only gathers its nodes' terms and
+combines them along its path (a wall's side and its balance of untouched paths, the
+time integrals, the caps: :meth:`._estimators.Estimator.per_path`). For all ``L^M``
+sequences that is ``L + L² + … + L^M`` maneuvers instead of ``M·L^M``.
+:func:`library_pass` scores each sequence alone (the scan over all its steps); the
+library takes it for sequences given under a trace, whose prefixes cannot be found on
+the host.
 """
 
 from __future__ import annotations
@@ -29,9 +42,13 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from . import _checks
+from ._crossings import position_moments
 from ._dynamics import error_dynamics, hurwitz
-from ._extended import GridSchedule, moment_checks, scan_events
+from ._estimators import ESTIMATORS, group_obstacles
+from ._extended import MAX_HEADING_ERROR, GridSchedule, moment_checks, scan_events
 from ._jit import jit
 from ._linalg import congruence, mv, unpack_sym
 from ._moments import RESULTS, result_code
@@ -151,3 +168,209 @@ def library_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, es
 def steps_per_maneuver(num_times, num_maneuvers) -> int:
     """``n = ⌈(num_times − 1)/M⌉``: at least ``num_times`` grid times in all."""
     return int(-(-(int(num_times) - 1) // int(num_maneuvers)))
+
+
+# ---------------------------------------------------------------------------------------
+# Sequences that share a beginning share its work.
+
+
+class PrefixTree(NamedTuple):
+    """The distinct prefixes of a set of sequences (N, M), level by level (host arrays;
+    level ``k`` holds the prefixes of length ``k + 1``, padded to a size that depends
+    only on N, M and the number of trims, so that chunks of one size share a program)."""
+
+    parent: tuple   # per level, (U_k,): the prefix's own prefix, in level k − 1
+    trim: tuple     # per level, (U_k,): its last trim
+    index: tuple    # per level, (N,): each sequence's prefix of that length
+
+
+def prefix_tree(seq, num_trims: int) -> PrefixTree:
+    """:class:`PrefixTree` of concrete sequences ``seq`` (N, M) of trim indices."""
+    seq = np.asarray(seq)
+    size, depth = seq.shape
+    parents, trims, index = [], [], []
+    prev = np.zeros((size,), np.int64)  # level −1: the one empty prefix
+    for k in range(depth):
+        keys, inverse = np.unique(np.stack([prev, seq[:, k]], 1), axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        bound = min(size, num_trims ** (k + 1))
+        pad = bound - keys.shape[0]
+        keys = np.concatenate([keys, np.repeat(keys[-1:], pad, 0)]) if pad else keys
+        parents.append(keys[:, 0])
+        trims.append(keys[:, 1])
+        index.append(inverse)
+        prev = inverse
+    return PrefixTree(tuple(parents), tuple(trims), tuple(index))
+
+
+def _padded(count: int) -> int:
+    """Rows of a level: a whole number of blocks beyond one block (see :func:`_rows`)."""
+    return count if count <= _BLOCK else -(-count // _BLOCK) * _BLOCK
+
+
+def _rows(fn, *xs):
+    """``vmap(fn)`` over the leading axis; in blocks of ``_BLOCK`` (``lax.map``) beyond
+    one block, where the rows are a whole number of blocks (:func:`_padded`)."""
+    size = jax.tree.leaves(xs)[0].shape[0]
+    if size <= _BLOCK:
+        return jax.vmap(fn)(*xs)
+    return jax.lax.map(lambda x: fn(*x), xs, batch_size=_BLOCK)
+
+
+def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
+                   linearization):
+    """One maneuver of trim ``trim`` from the state at its start (after the transition
+    jump): the moments after each of its ``n`` steps, ``(mean (n, 6), cov (n, 6, 6))``
+    (the mean with its correction ``δ``), the reference poses (n, 3), and the state at
+    its end ``(mean, cov, δ)`` before any jump: the steps of :func:`sequence_moments`
+    for one maneuver."""
+    n = tables.arcs.shape[1]
+    if linearization == "reference":
+        def step(carry, _):
+            m, c = carry
+            m = mv(tables.phi[trim], m) + mv(tables.g[trim], tables.d[trim])
+            c = congruence(tables.phi[trim], c) + tables.q[trim]
+            return (m, c), (m, c)
+
+        (m_end, c_end), (means, covs) = jax.lax.scan(step, (mean, cov), None, length=n)
+        end = (m_end, c_end, delta)
+    else:
+        zeros = jnp.zeros((n,), jnp.int32)
+        sched = GridSchedule(zeros, jnp.full((n,), trim), jnp.full((n,), tables.h[trim]),
+                             jnp.zeros((n,), bool), jnp.arange(n), jnp.asarray([n - 1]),
+                             jnp.zeros((n + 1,), jnp.int32), None, tables.phi, tables.q,
+                             tables.g, jnp.zeros((1, 6), mean.dtype),
+                             jnp.asarray(tables.h.shape[0]), jnp.asarray(True))
+        means, packed, deltas = scan_events(
+            vehicle, tables.trims.at(trim[None]), tables.a0[trim][None],
+            tables.d[trim][None], velocities[trim][None], sched, mean, cov,
+            linearization == "sigma", delta0=delta)
+        covs = unpack_sym(packed, 6)
+        end = (means[-1], covs[-1], deltas[-1])
+        means = means + deltas
+    reference = compose(pose, tables.arcs[trim])
+    return means, covs, reference, end
+
+
+#: Prefixes per call of the compiled program of one maneuver (:func:`_pieces`): every
+#: level of a tree goes through it in blocks of this many, so that one program serves
+#: all levels (and all libraries of a vehicle, grid and obstacle list).
+PIECE_BLOCK = 512
+
+
+@functools.partial(jit, static_argnames=("estimator", "linearization"))
+def _pieces(vehicle, tables, velocities, trim, prev_trim, state, obstacles, *, estimator,
+            linearization):
+    """A block of prefixes, each its parent's ``state`` (mean, cov, δ, end pose; (B, ...))
+    continued by one maneuver of trim ``trim`` (B,) after trim ``prev_trim`` (the
+    trim itself at a plan's start: no jump). Returns the states at the ends, the
+    estimator's per-time terms on the maneuver's ``n + 1`` times (its start, after the
+    jump, then its steps), its start terms, and the validity flags (finite, heading)."""
+    est = ESTIMATORS[estimator]
+    groups = group_obstacles(obstacles)
+    about_mean = linearization != "reference"
+    jitter = jnp.finfo(state[0].dtype).eps ** 1.5
+
+    def node(l, prev_l, m, c, dl, pose):
+        m = m.at[:3].add(velocities[prev_l] - velocities[l])  # the jump (44) into it
+        means, covs, reference, end = maneuver_piece(vehicle, tables, velocities, l, m, c,
+                                                     dl, pose, linearization)
+        means = jnp.concatenate([(m + dl)[None], means])
+        covs = jnp.concatenate([c[None], covs])
+        reference = jnp.concatenate([pose[None], reference])
+        nu_r = jnp.broadcast_to(velocities[l], reference.shape)
+        mp, pp = position_moments(means, covs, reference, nu_r, jitter, about_mean)
+        finite = (jnp.all(jnp.isfinite(means))
+                  & jnp.all(jnp.isfinite(jnp.diagonal(covs, axis1=-2, axis2=-1))))
+        heading = jnp.all(jnp.abs(means[:, 5]) < MAX_HEADING_ERROR)
+        return ((*end, reference[-1]), est.per_time(mp, pp, groups),
+                est.at_start(mp[:1], pp[:1], groups), finite, heading)
+
+    return jax.vmap(node)(trim, prev_trim, *state)
+
+
+@functools.partial(jit, static_argnames=("estimator", "log_failure", "linearization"))
+def _paths(tables, terms, start, finite, heading, seq, index, obstacles, *, estimator,
+           log_failure, linearization):
+    """Each sequence's P_pass (or ``log(1 − P_pass)``) from its prefixes' per-time terms
+    (per level, (U_k, n + 1, ...); ``index`` (N, M) its prefix in each level), NaN where
+    invalid."""
+    est = ESTIMATORS[estimator]
+    groups = group_obstacles(obstacles)
+    dtype = tables.h.dtype
+    n = tables.arcs.shape[1]
+
+    def one(s, where):
+        # The first maneuver's times from its start; the others' from their first step
+        # (their start is the previous maneuver's end, as its left limit).
+        parts = [jax.tree.map(lambda x: x[where[k]][(0 if k == 0 else 1):], lv)
+                 for k, lv in enumerate(terms)]
+        path = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+        steps = jnp.repeat(tables.h[s], n)
+        weights = 0.5 * (jnp.concatenate([jnp.zeros((1,), dtype), steps])
+                         + jnp.concatenate([steps, jnp.zeros((1,), dtype)]))
+        ok_finite = jnp.all(jnp.stack([f[where[k]] for k, f in enumerate(finite)]))
+        ok_heading = jnp.all(jnp.stack([h[where[k]] for k, h in enumerate(heading)]))
+        checks = [(jnp.all(tables.ok[s]), RESULTS.too_few_squarings),
+                  (jnp.all(tables.usable[s]), RESULTS.trim_infeasible),
+                  (ok_finite, RESULTS.nonfinite)]
+        if linearization != "reference":
+            checks.append((ok_heading, RESULTS.heading_out_of_range))
+        risk = est.per_path(path, jax.tree.map(lambda x: x[where[0]], start), weights,
+                            groups, log_failure)
+        return jnp.where(result_code(*checks) == RESULTS.successful, risk, jnp.nan)
+
+    return _rows(one, seq, index)
+
+
+def tree_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, estimator,
+              log_failure, linearization):
+    """P_pass (or ``log(1 − P_pass)``) of concrete sequences ``seq`` (N, M), NaN where
+    invalid, with the work per time done once per distinct prefix: the moments, the
+    position process and the estimator's per-time terms
+    (:meth:`._estimators.Estimator.per_time`) of maneuver ``k`` depend only on the first
+    ``k`` trims. For all ``L^M`` sequences that is ``L + L² + … + L^M`` maneuvers
+    instead of ``M·L^M``. The tree's levels go through one compiled program of a
+    maneuver, :data:`PIECE_BLOCK` prefixes at a time (:func:`_pieces`); each sequence
+    then gathers its prefixes' terms, and the estimator combines them along it
+    (:meth:`._estimators.Estimator.per_path`, :func:`_paths`).
+
+    Equal to :func:`library_pass` where ``n`` is even (the extended step pairs steps,
+    and an odd ``n`` pairs them within each maneuver here, across maneuver ends there)."""
+    seq = np.asarray(seq)
+    size = seq.shape[0]
+    tree = prefix_tree(seq, velocities.shape[0])
+    kw = dict(estimator=estimator, linearization=linearization)
+    dtype = mean0.dtype
+    # The parents' states are gathered on the host (one program then serves every
+    # level: its inputs are one block's, whatever the level's size).
+    # (Under a trace, e.g. a derivative with respect to the obstacles, with jax.numpy.)
+    xp = np if _checks.is_concrete(mean0, cov0, *jax.tree.leaves((vehicle, obstacles))) \
+        else jnp
+    state = tuple(xp.asarray(x)[None] for x in (mean0, cov0, jnp.zeros_like(mean0),
+                                                 jnp.zeros((3,), dtype)))
+    terms, starts, finite, heading = [], None, [], []
+    for k, (parent, trim) in enumerate(zip(tree.parent, tree.trim)):
+        prev = trim if k == 0 else tree.trim[k - 1][parent]
+        count = parent.shape[0]
+        take = np.minimum(np.arange(-(-count // PIECE_BLOCK) * PIECE_BLOCK), count - 1)
+        outs = []
+        for lo in range(0, take.shape[0], PIECE_BLOCK):
+            rows = take[lo:lo + PIECE_BLOCK]
+            outs.append(_pieces(vehicle, tables, velocities, trim[rows], prev[rows],
+                                tuple(x[parent[rows]] for x in state), obstacles, **kw))
+        out = jax.tree.map(lambda *xs: xp.concatenate([xp.asarray(x) for x in xs])[:count],
+                           *outs)
+        state = out[0]
+        terms.append(out[1])
+        finite.append(out[3])
+        heading.append(out[4])
+        if k == 0:
+            starts = out[2]
+    rows = np.stack(tree.index, -1)
+    pad = _padded(size) - size
+    seq_rows = np.concatenate([seq, np.repeat(seq[-1:], pad, 0)]) if pad else seq
+    rows = np.concatenate([rows, np.repeat(rows[-1:], pad, 0)]) if pad else rows
+    out = _paths(tables, terms, starts, finite, heading, jnp.asarray(seq_rows),
+                 jnp.asarray(rows), obstacles, log_failure=log_failure, **kw)
+    return out[:size]
