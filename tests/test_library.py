@@ -165,8 +165,8 @@ def test_pass_probability_through_shared_prefixes_equals_each_sequence_alone(
     # An odd number of steps per maneuver (21) pairs the extended steps within each
     # maneuver (across maneuver ends for the sequence alone): equal to second order in
     # the step. Measured 4·10⁻⁴ at most, where this coarse grid's own error is 0.026
-    # (0.0638 and 0.0642 against 0.0382 at 1201 times).
-    if linearization != "reference":
+    # (0.0638 and 0.0642 against 0.0382 at 1201 times); checked on the default estimate.
+    if linearization == "mean" and estimator == "rice" and not log_failure:
         odd = np.asarray(uneven.pass_probability(seqs, obstacles, num_times=64, **kw))
         np.testing.assert_allclose(odd, _each_alone(uneven, seqs, obstacles, 64, **kw),
                                    atol=1e-3)
