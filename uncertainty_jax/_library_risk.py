@@ -255,7 +255,7 @@ def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
 #: Prefixes per call of the compiled program of one maneuver (:func:`_pieces`): every
 #: level of a tree goes through it in blocks of this many, so that one program serves
 #: all levels (and all libraries of a vehicle, grid and obstacle list).
-PIECE_BLOCK = 512
+PIECE_BLOCK = 32
 
 
 @functools.partial(jit, static_argnames=("estimator", "linearization"))
