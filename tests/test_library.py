@@ -125,10 +125,11 @@ def test_pass_probability_from_step_tables_equals_propagate_on_its_grid(tank, un
     assert len(uneven._tables) == 1
 
 
-def _each_alone(library, seqs, obstacles, num_times, **kw):
-    """Each sequence scored on its own: the scan over all its steps and the estimator on
-    its whole grid (``_library_risk.library_pass``), not through its prefixes."""
-    from uncertainty_jax._library_risk import library_pass, steps_per_maneuver
+def _scored(library, seqs, obstacles, num_times, path, **kw):
+    """The library's sequences scored through their shared prefixes (``path="tree"``,
+    ``_library_risk.tree_pass``) or each alone (``"alone"``: the scan over all of a
+    sequence's steps and the estimator on its whole grid, ``library_pass``)."""
+    from uncertainty_jax._library_risk import library_pass, steps_per_maneuver, tree_pass
     from uncertainty_jax._obstacles import cast_obstacles
 
     library.pass_probability(seqs[:1], obstacles, num_times=num_times)  # the tables
@@ -136,9 +137,10 @@ def _each_alone(library, seqs, obstacles, num_times, **kw):
     mean0 = jnp.asarray(kw.pop("initial_mean", np.zeros(6)), jnp.float64)
     cov0 = jnp.asarray(kw.pop("initial_cov", np.zeros((6, 6))), jnp.float64)
     kw = dict(dict(estimator="rice", log_failure=False, linearization="mean"), **kw)
-    return np.asarray(library_pass(library.vehicle, tables, jnp.asarray(library.velocities),
-                                   jnp.asarray(seqs), mean0, cov0,
-                                   cast_obstacles(obstacles, jnp.float64), **kw))
+    fn = tree_pass if path == "tree" else library_pass
+    return np.asarray(fn(library.vehicle, tables, jnp.asarray(library.velocities),
+                         seqs if path == "tree" else jnp.asarray(seqs), mean0, cov0,
+                         cast_obstacles(obstacles, jnp.float64), **kw))
 
 
 @pytest.mark.parametrize("estimator,linearization,log_failure", [
@@ -149,8 +151,8 @@ def _each_alone(library, seqs, obstacles, num_times, **kw):
     pytest.param("union", "mean", False, marks=pytest.mark.slow)])
 def test_pass_probability_through_shared_prefixes_equals_each_sequence_alone(
         tank, uneven, estimator, linearization, log_failure):
-    # The library scores the distinct prefixes of its sequences once each
-    # (_library_risk.tree_pass): in any order, with repeats, and a start of its own.
+    # The distinct prefixes of the sequences scored once each (_library_risk.tree_pass):
+    # in any order, with repeats, and a start of its own.
     rng = np.random.default_rng(7)
     seqs = np.concatenate([uneven.enumerate(3)[rng.permutation(64)[:40]],
                            np.array([[1, 1, 1], [1, 1, 1], [3, 0, 2]])])
@@ -158,23 +160,23 @@ def test_pass_probability_through_shared_prefixes_equals_each_sequence_alone(
     kw = dict(estimator=estimator, linearization=linearization, log_failure=log_failure,
               initial_mean=np.array([0.01, 0.0, 0.0, -0.05, 0.04, 0.02]),
               initial_cov=1e-4 * np.eye(6))
-    got = np.asarray(uneven.pass_probability(seqs, obstacles, num_times=61, **kw))
-    want = _each_alone(uneven, seqs, obstacles, 61, **kw)
-    assert np.all(np.isfinite(want)) and np.ptp(want) > 0.1, want  # the obstacles count
-    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
-    # An odd number of steps per maneuver (21) pairs the extended steps within each
-    # maneuver (across maneuver ends for the sequence alone): equal to second order in
-    # the step. Measured 4·10⁻⁴ at most, where this coarse grid's own error is 0.026
-    # (0.0638 and 0.0642 against 0.0382 at 1201 times); checked on the default estimate.
-    if linearization == "mean" and estimator == "rice" and not log_failure:
-        odd = np.asarray(uneven.pass_probability(seqs, obstacles, num_times=64, **kw))
-        np.testing.assert_allclose(odd, _each_alone(uneven, seqs, obstacles, 64, **kw),
-                                   atol=1e-3)
-    # Invalid moments (a mean heading error past π/2 at the start) give NaN, as alone.
+    # 20 steps per maneuver, then 21: with an odd number the extended step's pairs stay
+    # within each maneuver both ways (an inert step pads each maneuver of a sequence
+    # alone).
+    for num_times in (61, 64):
+        got = _scored(uneven, seqs, obstacles, num_times, "tree", **kw)
+        want = _scored(uneven, seqs, obstacles, num_times, "alone", **kw)
+        assert np.all(np.isfinite(want)) and np.ptp(want) > 0.1, want  # obstacles count
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+    # The method takes either path (here the tree's, which saves work: 128 prefixes
+    # against 129 maneuvers), with the same values.
+    public = uneven.pass_probability(seqs, obstacles, num_times=64,
+                                     **{k: v for k, v in kw.items()})
+    np.testing.assert_allclose(np.asarray(public), want, rtol=1e-10, atol=1e-12)
+    # Invalid moments (a mean heading error past π/2 at the start) give NaN.
     bad = dict(kw, initial_mean=np.array([0.0, 0.0, 0.0, 0.0, 0.0, 2.0]))
     if linearization != "reference":
-        assert np.all(np.isnan(np.asarray(uneven.pass_probability(seqs[:3], obstacles,
-                                                                  num_times=61, **bad))))
+        assert np.all(np.isnan(_scored(uneven, seqs, obstacles, 61, "tree", **bad)))
 
 
 @pytest.mark.slow
@@ -189,10 +191,11 @@ def test_pass_probability_equal_durations_is_the_plans_grid(tank):
     want = np.asarray(uj.pass_probability(tank, library.plan(seqs), obstacles))
     assert np.ptp(want) > 0.5
     np.testing.assert_allclose(got, want, atol=1e-4)
-    # Chunks (the last padded) equal one call; batch axes are kept.
+    # Chunks (the last padded) equal one call; batch axes are kept. (The chunks of 50
+    # are scored each alone, the 216 through their prefixes: equal to rounding, 2·10⁻¹¹.)
     chunked = library.pass_probability(seqs.reshape(6, 36, 3), obstacles, chunk_size=50)
     assert chunked.shape == (6, 36)
-    np.testing.assert_allclose(np.asarray(chunked).ravel(), got, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(chunked).ravel(), got, rtol=1e-9)
     # Derivatives with respect to an obstacle, against central differences.
     near = seqs[np.flatnonzero((got > 0.2) & (got < 0.98))[:4]]
     assert near.shape == (4, 3)

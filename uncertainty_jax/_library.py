@@ -26,7 +26,7 @@ import numpy as np
 from . import _checks
 from ._batching import host_squarings, in_chunks
 from ._dynamics import dtype_of, error_dynamics, hurwitz
-from ._library_risk import library_pass, step_tables, steps_per_maneuver, tree_pass
+from ._library_risk import library_pass, score_sequences, step_tables, steps_per_maneuver
 from ._linalg import congruence, mv
 from ._moments import RESULTS, Moments, result_code
 from ._obstacles import cast_obstacles
@@ -172,9 +172,9 @@ class ManeuverLibrary:
 
         Sequences that begin alike share the work of their common maneuvers: each
         distinct prefix is propagated, and the estimator's per-time terms taken on it,
-        once (:func:`._library_risk.tree_pass`). Sequences given as a traced array (under
-        ``jax.jit``) are scored each alone, which gives the same values (to rounding
-        where ``n`` is even; to second order in the step where it is odd).
+        once (:func:`._library_risk.tree_pass`), where that saves work
+        (:func:`._library_risk.score_sequences`). Sequences given as a traced array (under
+        ``jax.jit``) are scored each alone, which gives the same values to rounding.
 
         **Returns:** shape ``sequences.shape[:-1]``; NaN where the moments are invalid
         or a trim cannot be held. Differentiable with respect to the obstacles.
@@ -209,8 +209,8 @@ class ManeuverLibrary:
         host = np.asarray(flat)
 
         def score(rows):
-            return tree_pass(self.vehicle, tables, velocities, rows, mean0, cov0,
-                             obstacles, **kwargs)
+            return score_sequences(self.vehicle, tables, velocities, rows, mean0, cov0,
+                                   obstacles, **kwargs)
 
         if size <= chunk_size:
             return score(host).reshape(batch)

@@ -103,7 +103,6 @@ def sequence_moments(vehicle, tables, velocities, seq, mean0, cov0, linearizatio
     jumps = jnp.concatenate([vel[1:] - vel[:-1], jnp.zeros((1, 3), vel.dtype)])
     jumps = jnp.concatenate([jumps, jnp.zeros_like(jumps)], axis=-1)
     jump = (k == n - 1) & (idx < num - 1)
-    events = num * n
     if linearization == "reference":
         def step(carry, x):
             m, cov = carry
@@ -115,14 +114,27 @@ def sequence_moments(vehicle, tables, velocities, seq, mean0, cov0, linearizatio
 
         _, (means, covs) = jax.lax.scan(step, (mean0, cov0), (trim_of, jump, idx))
     else:
-        sched = GridSchedule(idx, trim_of, h, jump, jnp.arange(events),
-                             jnp.arange(num) * n + n - 1, jnp.concatenate([idx[:1], idx]),
-                             None, tables.phi, tables.q, tables.g, jumps,
-                             jnp.asarray(tables.h.shape[0]), jnp.asarray(True))
+        # With an odd n, an inert step after each maneuver (its jump moved onto it), so
+        # that the extended step's pairs stay within maneuvers, as in tree_pass.
+        pad = n % 2
+        n_e = n + pad
+        idx_e = jnp.repeat(jnp.arange(num), n_e)
+        real = np.tile(np.arange(n_e), num) < n
+        idle = tables.h.shape[0]
+        trim_e = jnp.where(real, seq[idx_e], idle)
+        h_e = jnp.where(real, tables.h[seq[idx_e]], 0.0)
+        jump_e = (jnp.tile(jnp.arange(n_e), num) == n_e - 1) & (idx_e < num - 1)
+        sched = GridSchedule(idx_e, trim_e, h_e, jump_e, jnp.arange(num * n_e),
+                             jnp.arange(num) * n_e + n_e - 1,
+                             jnp.concatenate([idx[:1], idx]), None, tables.phi, tables.q,
+                             tables.g, jumps, jnp.asarray(idle), jnp.asarray(True))
         means, covs, deltas = scan_events(vehicle, tables.trims.at(seq), tables.a0[seq],
                                           tables.d[seq], vel, sched, mean0, cov0,
                                           linearization == "sigma")
-        means, covs = means + deltas, unpack_sym(covs, 6)
+        keep = np.flatnonzero(real)
+        means, covs = means[keep] + deltas[keep], unpack_sym(covs[keep], 6)
+        if pad:  # the jumps followed the inert steps: the kept states are before them
+            jump = jnp.zeros_like(jump)
     # The scans' states are after each step's jump; a maneuver's last grid time is its
     # left limit (as in :func:`propagate`), before the jump.
     means = means + jnp.where(jump[:, None], jumps[idx], 0.0)
@@ -323,8 +335,26 @@ def _paths(tables, terms, start, finite, heading, seq, index, obstacles, *, esti
     return _rows(one, seq, index)
 
 
+def score_sequences(vehicle, tables, velocities, seq, mean0, cov0, obstacles, **kw):
+    """P_pass of concrete sequences ``seq`` (N, M) by :func:`tree_pass` where sharing
+    their prefixes saves work, else by :func:`library_pass` (each alone): the tree's
+    maneuvers, padded to whole blocks of :data:`PIECE_BLOCK`, against ``M·N`` padded
+    to whole blocks of ``_BLOCK`` (a prefix and a sequence's maneuver cost about the
+    same). Small batches that share little (a few sampled sequences) go alone."""
+    seq = np.asarray(seq)
+    size, depth = seq.shape
+    tree = prefix_tree(seq, velocities.shape[0])
+    shared = sum(-(-p.shape[0] // PIECE_BLOCK) * PIECE_BLOCK for p in tree.parent)
+    alone = depth * (size if size <= _BLOCK else _padded(size))
+    if shared < alone:
+        return tree_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, tree=tree,
+                         **kw)
+    return library_pass(vehicle, tables, velocities, jnp.asarray(seq), mean0, cov0,
+                        obstacles, **kw)
+
+
 def tree_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, estimator,
-              log_failure, linearization):
+              log_failure, linearization, tree=None):
     """P_pass (or ``log(1 − P_pass)``) of concrete sequences ``seq`` (N, M), NaN where
     invalid, with the work per time done once per distinct prefix: the moments, the
     position process and the estimator's per-time terms
@@ -335,11 +365,10 @@ def tree_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, estim
     then gathers its prefixes' terms, and the estimator combines them along it
     (:meth:`._estimators.Estimator.per_path`, :func:`_paths`).
 
-    Equal to :func:`library_pass` where ``n`` is even (the extended step pairs steps,
-    and an odd ``n`` pairs them within each maneuver here, across maneuver ends there)."""
+    Equal to :func:`library_pass` to rounding."""
     seq = np.asarray(seq)
     size = seq.shape[0]
-    tree = prefix_tree(seq, velocities.shape[0])
+    tree = prefix_tree(seq, velocities.shape[0]) if tree is None else tree
     kw = dict(estimator=estimator, linearization=linearization)
     dtype = mean0.dtype
     # The parents' states are gathered on the host (one program then serves every
