@@ -188,8 +188,7 @@ def steps_per_maneuver(num_times, num_maneuvers) -> int:
 
 class PrefixTree(NamedTuple):
     """The distinct prefixes of a set of sequences (N, M), level by level (host arrays;
-    level ``k`` holds the prefixes of length ``k + 1``, padded to a size that depends
-    only on N, M and the number of trims, so that chunks of one size share a program)."""
+    level ``k`` holds the prefixes of length ``k + 1``)."""
 
     parent: tuple   # per level, (U_k,): the prefix's own prefix, in level k − 1
     trim: tuple     # per level, (U_k,): its last trim
@@ -205,9 +204,6 @@ def prefix_tree(seq, num_trims: int) -> PrefixTree:
     for k in range(depth):
         keys, inverse = np.unique(np.stack([prev, seq[:, k]], 1), axis=0, return_inverse=True)
         inverse = inverse.reshape(-1)
-        bound = min(size, num_trims ** (k + 1))
-        pad = bound - keys.shape[0]
-        keys = np.concatenate([keys, np.repeat(keys[-1:], pad, 0)]) if pad else keys
         parents.append(keys[:, 0])
         trims.append(keys[:, 1])
         index.append(inverse)
@@ -388,7 +384,11 @@ def tree_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, estim
             rows = take[lo:lo + PIECE_BLOCK]
             outs.append(_pieces(vehicle, tables, velocities, trim[rows], prev[rows],
                                 tuple(x[parent[rows]] for x in state), obstacles, **kw))
-        out = jax.tree.map(lambda *xs: xp.concatenate([xp.asarray(x) for x in xs])[:count],
+        # Each level's terms padded to a size that depends only on N, M and L, so that
+        # chunks of one size share the program of the paths.
+        bound = min(size, velocities.shape[0] ** (k + 1))
+        take = np.minimum(np.arange(bound), count - 1)
+        out = jax.tree.map(lambda *xs: xp.concatenate([xp.asarray(x) for x in xs])[take],
                            *outs)
         state = out[0]
         terms.append(out[1])
