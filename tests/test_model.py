@@ -323,6 +323,22 @@ def test_every_public_function_takes_a_model():
                                uj.propagate(model, lib.plan(seq), jnp.array([20.0])).cov[:, -1],
                                rtol=1e-9, atol=1e-14)
     assert np.all(np.isfinite(lib.pass_probability(seq, wall)))
+    # Through shared prefixes as each alone, with a trim the actuators cannot hold (NaN).
+    from uncertainty_jax._library_risk import library_pass, steps_per_maneuver, tree_pass
+    from uncertainty_jax._obstacles import cast_obstacles
+
+    with pytest.warns(RuntimeWarning, match="cannot hold trims \\[2\\]"):
+        lib3 = uj.ManeuverLibrary(model, jnp.array([[1.5, 0, 0], [1.5, 0, 0.15],
+                                                    [3.5, 0, 0]]), jnp.array([10.0] * 3))
+    seq3 = lib3.enumerate(2)
+    lib3.pass_probability(seq3[:1], wall)  # the step tables
+    args = (model, lib3._tables[steps_per_maneuver(301, 2)], lib3.velocities)
+    rest = (jnp.zeros(6), jnp.zeros((6, 6)), cast_obstacles(wall, jnp.float64))
+    kw = dict(estimator="rice", log_failure=False, linearization="mean")
+    shared = np.asarray(tree_pass(*args, seq3, *rest, **kw))
+    alone = np.asarray(library_pass(*args, jnp.asarray(seq3), *rest, **kw))
+    np.testing.assert_array_equal(np.isnan(shared), np.any(seq3 == 2, axis=-1))
+    np.testing.assert_allclose(shared, alone, rtol=1e-10)
 
     def perturbed(node):
         base = uj.otter()
