@@ -191,11 +191,11 @@ def test_pass_probability_equal_durations_is_the_plans_grid(tank):
     want = np.asarray(uj.pass_probability(tank, library.plan(seqs), obstacles))
     assert np.ptp(want) > 0.5
     np.testing.assert_allclose(got, want, atol=1e-4)
-    # Chunks (the last padded) equal one call; batch axes are kept. (The chunks of 50
-    # are scored each alone, the 216 through their prefixes: equal to rounding, 2·10⁻¹¹.)
-    chunked = library.pass_probability(seqs.reshape(6, 36, 3), obstacles, chunk_size=50)
+    # Chunks (the last padded) equal one call; batch axes are kept. (Chunks of 100, like
+    # the 216, go through their prefixes.)
+    chunked = library.pass_probability(seqs.reshape(6, 36, 3), obstacles, chunk_size=100)
     assert chunked.shape == (6, 36)
-    np.testing.assert_allclose(np.asarray(chunked).ravel(), got, rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(chunked).ravel(), got, rtol=1e-12)
     # Derivatives with respect to an obstacle, against central differences.
     near = seqs[np.flatnonzero((got > 0.2) & (got < 0.98))[:4]]
     assert near.shape == (4, 3)

@@ -54,7 +54,10 @@ one call of the crossing rate, grouped by vertex count and summed per region
 (:class:`Regions`, :func:`group_obstacles`). A program's size, and its compile time,
 then grow little with the number of obstacles (``benchmarks/README.md``).
 
-A new estimator subclasses :class:`Estimator` and is added to :data:`ESTIMATORS`.
+A new estimator subclasses :class:`Estimator`, implements :meth:`Estimator.estimate`
+(or the split :meth:`~Estimator.per_time`, :meth:`~Estimator.at_start`,
+:meth:`~Estimator.per_path`, whose per-time work sequences with a common prefix then
+share), and is added to :data:`ESTIMATORS`.
 """
 
 from __future__ import annotations
@@ -110,7 +113,8 @@ class Estimator(abc.ABC):
 
     def estimate(self, m, p, weights, groups, log_failure):
         """The estimate from the moments, for estimators without a split of their own."""
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} implements neither estimate "
+                                  "nor per_path")
 
 
 class Crossings(Estimator):

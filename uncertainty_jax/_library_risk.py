@@ -169,12 +169,7 @@ def library_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, es
                             log_failure, about_mean=linearization != "reference")
         return jnp.where(result == RESULTS.successful, risk, jnp.nan)
 
-    size = seq.shape[0]
-    if size <= _BLOCK:
-        return jax.vmap(one)(seq)
-    pad = -size % _BLOCK
-    rows = jnp.concatenate([seq, jnp.repeat(seq[-1:], pad, 0)]) if pad else seq
-    return jax.lax.map(one, rows, batch_size=_BLOCK)[:size]
+    return _rows(one, seq)
 
 
 def steps_per_maneuver(num_times, num_maneuvers) -> int:
@@ -211,18 +206,29 @@ def prefix_tree(seq, num_trims: int) -> PrefixTree:
     return PrefixTree(tuple(parents), tuple(trims), tuple(index))
 
 
+def _whole_blocks(count: int, block: int) -> int:
+    """``count`` rounded up to a whole number of ``block``."""
+    return -(-count // block) * block
+
+
 def _padded(count: int) -> int:
-    """Rows of a level: a whole number of blocks beyond one block (see :func:`_rows`)."""
-    return count if count <= _BLOCK else -(-count // _BLOCK) * _BLOCK
+    """The rows :func:`_rows` computes for ``count``: beyond one block, a whole number
+    of blocks."""
+    return count if count <= _BLOCK else _whole_blocks(count, _BLOCK)
 
 
 def _rows(fn, *xs):
-    """``vmap(fn)`` over the leading axis; in blocks of ``_BLOCK`` (``lax.map``) beyond
-    one block, where the rows are a whole number of blocks (:func:`_padded`)."""
+    """``vmap(fn)`` over the leading axis; beyond one block, in blocks of ``_BLOCK``
+    (``lax.map``), the rows padded with copies of the last to a whole number of blocks
+    (a remainder would be a second, separately compiled copy of the block's program)."""
     size = jax.tree.leaves(xs)[0].shape[0]
     if size <= _BLOCK:
         return jax.vmap(fn)(*xs)
-    return jax.lax.map(lambda x: fn(*x), xs, batch_size=_BLOCK)
+    pad = _padded(size) - size
+    if pad:
+        xs = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), xs)
+    return jax.tree.map(lambda y: y[:size],
+                        jax.lax.map(lambda x: fn(*x), xs, batch_size=_BLOCK))
 
 
 def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
@@ -340,8 +346,8 @@ def score_sequences(vehicle, tables, velocities, seq, mean0, cov0, obstacles, **
     seq = np.asarray(seq)
     size, depth = seq.shape
     tree = prefix_tree(seq, velocities.shape[0])
-    shared = sum(-(-p.shape[0] // PIECE_BLOCK) * PIECE_BLOCK for p in tree.parent)
-    alone = depth * (size if size <= _BLOCK else _padded(size))
+    shared = sum(_whole_blocks(p.shape[0], PIECE_BLOCK) for p in tree.parent)
+    alone = depth * _padded(size)
     if shared < alone:
         return tree_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, tree=tree,
                          **kw)
@@ -378,7 +384,7 @@ def tree_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, estim
     for k, (parent, trim) in enumerate(zip(tree.parent, tree.trim)):
         prev = trim if k == 0 else tree.trim[k - 1][parent]
         count = parent.shape[0]
-        take = np.minimum(np.arange(-(-count // PIECE_BLOCK) * PIECE_BLOCK), count - 1)
+        take = np.minimum(np.arange(_whole_blocks(count, PIECE_BLOCK)), count - 1)
         outs = []
         for lo in range(0, take.shape[0], PIECE_BLOCK):
             rows = take[lo:lo + PIECE_BLOCK]
@@ -396,10 +402,6 @@ def tree_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, estim
         heading.append(out[4])
         if k == 0:
             starts = out[2]
-    rows = np.stack(tree.index, -1)
-    pad = _padded(size) - size
-    seq_rows = np.concatenate([seq, np.repeat(seq[-1:], pad, 0)]) if pad else seq
-    rows = np.concatenate([rows, np.repeat(rows[-1:], pad, 0)]) if pad else rows
-    out = _paths(tables, terms, starts, finite, heading, jnp.asarray(seq_rows),
-                 jnp.asarray(rows), obstacles, log_failure=log_failure, **kw)
-    return out[:size]
+    return _paths(tables, terms, starts, finite, heading, jnp.asarray(seq),
+                  jnp.asarray(np.stack(tree.index, -1)), obstacles, log_failure=log_failure,
+                  **kw)
