@@ -188,7 +188,8 @@ def test_pass_probability_equal_durations_is_the_plans_grid(tank):
     seqs = library.enumerate(3)
     obstacles = [uj.Segment([3.0, 0.3], [3.0, 2.5]), OBSTACLES[1]]
     got = np.asarray(library.pass_probability(seqs, obstacles))
-    want = np.asarray(uj.pass_probability(tank, library.plan(seqs), obstacles))
+    want = np.asarray(uj.pass_probability(tank, library.plan(seqs), obstacles,
+                                          placement="uniform"))
     assert np.ptp(want) > 0.5
     np.testing.assert_allclose(got, want, atol=1e-4)
     # Chunks (the last padded) equal one call; batch axes are kept. (Chunks of 100, like

@@ -160,9 +160,11 @@ def test_obstacle_lists_combine_as_their_members(tank, paper):
 @pytest.mark.slow
 def test_obstacle_list_gradients_are_their_members(tank, paper):
     # log P_pass of a list is the sum of its members' (above), so its gradient with
-    # respect to each obstacle's parameters is that obstacle's alone.
+    # respect to each obstacle's parameters is that obstacle's alone: on a grid that
+    # does not depend on the obstacles (adaptive nodes gather by all of them).
     def log_pass(obs):
-        return jnp.log(uj.pass_probability(tank, paper, obs, num_times=101))
+        return jnp.log(uj.pass_probability(tank, paper, obs, num_times=101,
+                                           placement="uniform"))
 
     whole = jax.grad(log_pass)(SPREAD)
     for i, ob in enumerate(SPREAD):
@@ -184,9 +186,76 @@ def test_wall_tangent_to_the_mean_path(tank, paper):
 
 @pytest.mark.slow
 def test_grid_convergence(tank, paper):
-    coarse = uj.pass_probability(tank, paper, [lib(TIP)], num_times=301)
-    fine = uj.pass_probability(tank, paper, [lib(TIP)], num_times=1201)
-    assert abs(float(coarse) - float(fine)) < 2e-3
+    fine = float(uj.pass_probability(tank, paper, [lib(TIP)], num_times=1201,
+                                     placement="uniform"))
+    coarse = uj.pass_probability(tank, paper, [lib(TIP)], num_times=301, placement="uniform")
+    assert abs(float(coarse) - fine) < 2e-3
+    # The default: 81 nodes placed by the encounter among 101 knots, as close.
+    assert abs(float(uj.pass_probability(tank, paper, [lib(TIP)])) - fine) < 2e-3
+
+
+def test_knot_interpolation_follows_the_fine_grid_and_stays_positive(tank, paper):
+    """The position process interpolated between the 101 knots (``_nodes.interpolate``)
+    against the moments stepped on a fine even grid at the same times."""
+    from uncertainty_jax import _nodes, _risk
+
+    vel, dur = jnp.asarray(paper.velocities), jnp.asarray(paper.durations)
+    zero, zeros = jnp.zeros(6), jnp.zeros((6, 6))
+    (knots, m_k, p_k), ok = jax.jit(_risk._knot_process, static_argnums=(5, 6, 7))(
+        tank, vel, dur, zero, zeros, (10, 6), 101, "mean")
+    (m_f, p_f, _), ok_f = jax.jit(_risk._grid_process, static_argnums=(5, 6, 7))(
+        tank, vel, dur, zero, zeros, (10, 4), 1201, "mean")
+    assert int(ok) == int(ok_f) == 0
+    times = jnp.linspace(0.0, float(jnp.sum(dur)), 1201)
+    m_i, p_i = jax.jit(_nodes.interpolate)(knots, m_k, p_k, times)
+    # Within a millimetre (the spread is 5-10 cm): mostly the coarser steps' own error.
+    assert float(jnp.max(jnp.abs(m_i[:, :2] - m_f[:, :2]))) < 1e-3
+    sd_i = np.sqrt(np.diagonal(np.asarray(p_i), axis1=1, axis2=2))
+    sd_f = np.sqrt(np.diagonal(np.asarray(p_f), axis1=1, axis2=2))
+    late = np.asarray(times) > 2.0  # past the start, where the spread grows from zero
+    np.testing.assert_allclose(sd_i[late, :2], sd_f[late, :2], rtol=5e-3)
+    np.testing.assert_allclose(sd_i[late, 2:], sd_f[late, 2:], rtol=2e-2)
+    # Positive semi-definite everywhere, the start included (an entrywise interpolation
+    # of the covariance is not).
+    eig = np.linalg.eigvalsh(np.asarray(p_i))
+    assert np.all(eig[:, 0] >= -1e-12 * eig[:, -1])
+
+
+def test_nodes_gather_where_the_mean_path_meets_the_obstacle(tank, paper):
+    from uncertainty_jax import _nodes, _risk
+    from uncertainty_jax._estimators import group_obstacles
+    from uncertainty_jax._obstacles import cast_obstacles
+
+    vel, dur = jnp.asarray(paper.velocities), jnp.asarray(paper.durations)
+    (knots, m_k, p_k), _ = jax.jit(_risk._knot_process, static_argnums=(5, 6, 7))(
+        tank, vel, dur, jnp.zeros(6), jnp.zeros((6, 6)), (10, 6), 101, "mean")
+    total = float(jnp.sum(dur))
+    for ob, window in ((WALL, (15.0, 20.0)), (TIP, (4.0, 14.0))):
+        groups = group_obstacles(cast_obstacles([lib(ob)], jnp.float64))
+        t = np.asarray(jax.jit(_nodes.place, static_argnums=4)(knots, m_k, p_k, groups, 81))
+        assert t[0] == 0.0 and t[-1] == total and np.all(np.diff(t) > 0)
+        inside = np.mean((t > window[0]) & (t < window[1]))
+        assert inside > 2 * (window[1] - window[0]) / total, (ob, inside)
+        # Every part of the plan keeps nodes: the even share (FLOOR).
+        assert np.max(np.diff(t)) <= total / (_nodes.FLOOR * 80) + 1e-9
+    # The weights are the trapezoid rule's: they integrate 1 and t exactly.
+    w = np.asarray(_nodes.trapezoid(jnp.asarray(t)))
+    assert np.sum(w) == pytest.approx(total, rel=1e-14)
+    assert np.sum(w * t) == pytest.approx(total**2 / 2, rel=1e-14)
+
+
+@pytest.mark.parametrize("linearization", ["mean",
+                                           pytest.param("reference", marks=pytest.mark.slow)])
+def test_adaptive_nodes_match_a_fine_even_grid(tank, paper, linearization):
+    """On the Table I wall, a square beside it and the swept tip: 81 placed nodes
+    against 1201 even times (the moments stepped at each), to 2·10⁻³ in P_pass and in
+    log(1 − P_pass)'s scale."""
+    for obs in ([lib(WALL)], [lib(WALL), lib(SQUARE)], [lib(TIP)]):
+        kw = dict(linearization=linearization)
+        fine = float(uj.pass_probability(tank, paper, obs, placement="uniform",
+                                         num_times=1201, **kw))
+        got = float(uj.pass_probability(tank, paper, obs, **kw))
+        assert abs(got - fine) < 2e-3, (obs, got, fine)
 
 
 # -- transforms, batching, dtypes -------------------------------------------------------
@@ -314,6 +383,12 @@ def test_bad_arguments(tank, paper):
         uj.pass_probability(tank, paper, [lib(WALL)], estimator="worst")
     with pytest.raises(ValueError, match="num_times"):
         uj.pass_probability(tank, paper, [lib(WALL)], num_times=2)
+    with pytest.raises(ValueError, match="placement must be one of"):
+        uj.pass_probability(tank, paper, [lib(WALL)], placement="even")
+    with pytest.raises(ValueError, match="num_steps must be an int >= 3"):
+        uj.pass_probability(tank, paper, [lib(WALL)], num_steps=2)
+    with pytest.raises(ValueError, match="num_steps applies to placement='adaptive'"):
+        uj.pass_probability(tank, paper, [lib(WALL)], placement="uniform", num_steps=101)
     with pytest.raises(TypeError, match="vehicle"):
         uj.pass_probability(paper, paper, [lib(WALL)])
     with pytest.raises(ValueError, match="positive total duration"):

@@ -391,6 +391,29 @@ def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarin
                                                             *moment_checks(mean, cov))
 
 
+def knot_moments(vehicle, velocities, durations, num_steps, mean0, cov0, squarings,
+                 statistical=False):
+    """One plan: moments linearised about the mean at the knots of its grid, the times
+    ``linspace(0, T, num_steps)`` merged with the maneuver ends (right limits there:
+    after the transition jump), for interpolation (:mod:`._nodes`).
+
+    **Returns:** ``(times (E,), mean (E, 6), cov (E, 6, 6), reference (E, 3), idx (E,),
+    result ())``, E = ``num_steps + M − 1`` (the plan's end once), non-decreasing
+    times, ``idx`` the maneuver each knot's state is in."""
+    sched, _, checks, late, mean0, cov0, means, covs, deltas = _run(
+        vehicle, velocities, durations, num_steps, mean0, cov0, squarings, statistical)
+    # Every event but the last, which is the plan's end a second time (the last
+    # maneuver's end, after the grid's last time).
+    times = jnp.concatenate([jnp.zeros((1,), sched.h.dtype), jnp.cumsum(sched.h)[:-1]])
+    mean = jnp.concatenate([mean0[None], (means + deltas)[:-1]])
+    cov = jnp.concatenate([cov0[None], unpack_sym(covs[:-1], 6)])
+    idx = jnp.concatenate([jnp.zeros((1,), sched.idx.dtype),
+                           (sched.idx + sched.jump.astype(sched.idx.dtype))[:-1]])
+    reference = reference_at(velocities, durations, idx, times)
+    return times, mean, cov, reference, idx, result_code(*checks, *late,
+                                                         *moment_checks(mean, cov))
+
+
 def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, squarings,
                statistical=False):
     """One plan: moments linearised about the mean at any ``times`` (K,), any order.

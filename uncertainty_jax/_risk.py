@@ -20,10 +20,11 @@ import numpy as np
 from . import _checks
 from ._batching import flat_inputs, grid_squarings, in_chunks, vmap_rows
 from ._crossings import position_moments
-from ._estimators import ESTIMATORS, check_estimator
-from ._extended import check_linearization, grid_moments
+from ._estimators import ESTIMATORS, check_estimator, group_obstacles
+from ._extended import check_linearization, grid_moments, knot_moments
 from ._forward import live_leaves, value_and_gradient, value_and_jacobian
 from ._moments import RESULTS
+from ._nodes import DEFAULT_NODES, DEFAULT_STEPS, check_placement, nodes_process
 from ._obstacles import cast_obstacles, check_obstacles
 from ._plan import Plan
 from ._propagate import propagate_one
@@ -58,8 +59,9 @@ _BLOCK = 64  # plans per block of the forward pass (see _pass_rows)
 
 def _grid_process(vehicle, velocities, durations, mean0, cov0, squarings, num_times,
                   linearization):
-    """One plan's Gaussian position process on the risk grid: ``((m (K, 4), p (K, 4, 4),
-    weights (K,)), result ())`` (:func:`._crossings.position_moments` of the moments)."""
+    """One plan's Gaussian position process on the even risk grid: ``((m (K, 4), p (K, 4,
+    4), weights (K,)), result ())`` (:func:`._crossings.position_moments` of the
+    moments)."""
     times, nu_r, weights = _grid_inputs(velocities, durations, num_times)
     about_mean = linearization != "reference"
     if about_mean:
@@ -77,38 +79,83 @@ def _grid_process(vehicle, velocities, durations, mean0, cov0, squarings, num_ti
     return (m, p, weights), result
 
 
+def _knot_process(vehicle, velocities, durations, mean0, cov0, squarings, num_steps,
+                  linearization):
+    """One plan's position process at the knots of :mod:`._nodes` (the even grid of
+    ``num_steps`` times merged with the maneuver ends): ``((times (E,), m (E, 4),
+    p (E, 4, 4)), result ())``."""
+    about_mean = linearization != "reference"
+    if about_mean:
+        times, mean, cov, reference, idx, result = knot_moments(
+            vehicle, velocities, durations, num_steps, mean0, cov0, squarings[1],
+            linearization == "sigma")
+    else:
+        # The closed form at the grid times and the maneuver ends (left limits there).
+        grid = jnp.linspace(0.0, 1.0, num_steps, dtype=durations.dtype) * jnp.sum(durations)
+        times = jnp.sort(jnp.concatenate([grid, jnp.cumsum(durations)[:-1]]))
+        moments = propagate_one(vehicle, velocities, durations, times, mean0, cov0,
+                                squarings, "sorted")
+        mean, cov, reference, result = moments.mean, moments.cov, moments.reference, \
+            moments.result
+        idx = jnp.clip(jnp.searchsorted(jnp.cumsum(durations), times, side="left",
+                                        method="compare_all"), 0, durations.shape[0] - 1)
+    jitter = jnp.finfo(mean.dtype).eps ** 1.5
+    m, p = position_moments(mean, cov, reference, velocities[idx], jitter, about_mean)
+    return (times, m, p), result
+
+
+def _process(placement):
+    """The plan's part of the pipeline: the position process on the grid (uniform) or
+    at the knots (adaptive)."""
+    return _grid_process if placement == "uniform" else _knot_process
+
+
+def _estimate(parts, obstacles, placement, num_times, estimator, log_failure):
+    """The obstacles' part: the estimator on the grid, or on nodes placed among the
+    knots by the encounters (:func:`._nodes.nodes_process`)."""
+    if placement == "uniform":
+        m, p, weights = parts
+    else:
+        m, p, weights = nodes_process(*parts, group_obstacles(obstacles), num_times)
+    return ESTIMATORS[estimator](m, p, weights, obstacles, log_failure)
+
+
 def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings, num_times,
-              estimator, log_failure, linearization):
-    """One plan: the position process on the risk grid, then the estimator (as
-    :func:`risk_on_grid`); NaN where the moments are invalid."""
-    (m, p, weights), result = _grid_process(vehicle, velocities, durations, mean0, cov0,
-                                            squarings, num_times, linearization)
-    risk = ESTIMATORS[estimator](m, p, weights, obstacles, log_failure)
+              estimator, log_failure, linearization, placement, num_steps):
+    """One plan: the position process, then the estimator (as :func:`risk_on_grid`); NaN
+    where the moments are invalid."""
+    size = num_times if placement == "uniform" else num_steps
+    parts, result = _process(placement)(vehicle, velocities, durations, mean0, cov0,
+                                        squarings, size, linearization)
+    risk = _estimate(parts, obstacles, placement, num_times, estimator, log_failure)
     return jnp.where(result == RESULTS.successful, risk, jnp.nan)
 
 
 def _pass_one_split_gradient(args, live, squarings, num_times, estimator, log_failure,
-                             linearization):
+                             linearization, placement, num_steps):
     """One plan's risk and its gradient over the ``live`` leaves of ``args`` (as
     :func:`._forward.value_and_gradient`), split at the position process: forward mode
-    through the moments (few inputs, a long scan), reverse mode through the estimator
-    (many outputs of the moments, few of it: its cost stays that of the forward pass
-    however many edges the obstacles have)."""
+    through the moments (few inputs, a long scan), reverse mode through the node
+    placement and the estimator (many outputs of the moments, few of it: its cost stays
+    that of the forward pass however many edges the obstacles have)."""
     obstacles = args[5]
     n_plan = len(jax.tree.leaves(args[:5]))
     live_plan, live_obs = live[:n_plan], live[n_plan:]
+    size = num_times if placement == "uniform" else num_steps
 
     def process(*plan_args):
-        parts, result = _grid_process(*plan_args, squarings, num_times, linearization)
+        parts, result = _process(placement)(*plan_args, squarings, size, linearization)
         return parts, result.astype(parts[0].dtype)  # a float, so that jvp carries it
 
     if any(live_plan):
         (parts, result), d_parts = value_and_jacobian(process, args[:5], live_plan)
     else:
         parts, result = process(*args[:5])
+    count = len(parts)
     risk, g = value_and_gradient(
-        lambda m, p, w, obs: ESTIMATORS[estimator](m, p, w, obs, log_failure),
-        (*parts, obstacles), (True, True, True) + live_obs, "reverse")
+        lambda *a: _estimate(a[:count], a[count], placement, num_times, estimator,
+                             log_failure),
+        (*parts, obstacles), (True,) * count + live_obs, "reverse")
     sizes = [x.size for x in parts]
     grads = []
     if any(live_plan):
@@ -121,16 +168,18 @@ def _pass_one_split_gradient(args, live, squarings, num_times, estimator, log_fa
 
 
 def _pass_vmapped(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_batched,
-                  squarings, num_times, estimator, log_failure, linearization):
+                  squarings, num_times, estimator, log_failure, linearization, placement,
+                  num_steps):
     in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0, None)
     return vmap_rows(lambda *a: _pass_one(*a, squarings, num_times, estimator, log_failure,
-                                          linearization),
+                                          linearization, placement, num_steps),
                      in_axes=in_axes)(vehicle, velocities, durations, mean0, cov0, obstacles)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7, 8, 9, 10, 11))
+@functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7, 8, 9, 10, 11, 12, 13))
 def _pass_rows(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_batched,
-               squarings, num_times, estimator, log_failure, linearization):
+               squarings, num_times, estimator, log_failure, linearization, placement,
+               num_steps):
     """:func:`_pass_one` over the leading (plan) axis of the flattened batch.
 
     The forward pass runs in blocks of ``_BLOCK`` plans (``lax.map``): the moments on the
@@ -153,27 +202,33 @@ def _pass_rows(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_b
     def one(xs):
         veh = xs[4] if vehicle_batched else vehicle
         return _pass_one(veh, *xs[:4], obstacles, squarings, num_times, estimator,
-                         log_failure, linearization)
+                         log_failure, linearization, placement, num_steps)
 
     return jax.lax.map(one, rows, batch_size=block)[:size]
 
 
 @_pass_rows.defjvp
 def _pass_rows_jvp(vehicle_batched, squarings, num_times, estimator, log_failure,
-                   linearization, primals, tangents):
+                   linearization, placement, num_steps, primals, tangents):
     return jax.jvp(lambda *args: _pass_vmapped(*args, vehicle_batched, squarings, num_times,
-                                               estimator, log_failure, linearization),
+                                               estimator, log_failure, linearization,
+                                               placement, num_steps),
                    primals, tangents)
 
 
 @functools.partial(jit, static_argnames=("squarings", "batch", "dtype", "num_times",
-                                             "estimator", "log_failure", "linearization"))
+                                             "estimator", "log_failure", "linearization",
+                                             "placement", "num_steps"))
 def pass_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, squarings,
-                  batch, dtype, num_times, estimator, log_failure, linearization="mean"):
+                  batch, dtype, num_times, estimator, log_failure, linearization="mean",
+                  placement="uniform", num_steps=0):
+    """P_pass of a batch (:func:`_pass_one` per plan); ``placement="uniform"`` is the
+    even grid of ``num_times`` (``num_steps`` unused), ``"adaptive"`` ``num_times`` nodes
+    among the knots of ``num_steps`` (:mod:`._nodes`)."""
     vehicle, vehicle_batched, *rows = flat_inputs(vehicle, velocities, durations, mean0,
                                                   cov0, batch, dtype)
     args = (vehicle, *rows, obstacles, vehicle_batched, squarings, num_times, estimator,
-            log_failure, linearization)
+            log_failure, linearization, placement, num_steps)
     # A batch that fits one block is the plain vmap: no loop, and no custom JVP whose
     # rule would trace the whole program a second time under differentiation.
     risk = _pass_vmapped(*args) if rows[0].shape[0] <= _BLOCK else _pass_rows(*args)
@@ -194,10 +249,10 @@ MAX_FORWARD_INPUTS = 64
 
 @functools.partial(jit, static_argnames=("live", "method", "squarings", "batch", "dtype",
                                              "num_times", "estimator", "log_failure",
-                                             "linearization"))
+                                             "linearization", "placement", "num_steps"))
 def pass_gradient_batched(vehicle, velocities, durations, mean0, cov0, obstacles, *, live,
                           method, squarings, batch, dtype, num_times, estimator,
-                          log_failure, linearization):
+                          log_failure, linearization, placement="uniform", num_steps=0):
     """:func:`pass_batched`, and each plan's gradient with respect to its own inputs
     (its rows of the broadcast batch, and the shared vehicle and obstacles) that ``live``
     flags: ``(risk batch, gradient batch + (n,))``, the gradient raveled in the leaf
@@ -212,7 +267,7 @@ def pass_gradient_batched(vehicle, velocities, durations, mean0, cov0, obstacles
         def one(veh, *xs):
             return _pass_one_split_gradient((veh, *xs, obstacles), live, squarings,
                                             num_times, estimator, log_failure,
-                                            linearization)
+                                            linearization, placement, num_steps)
 
         in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0)
         risk, grad = vmap_rows(one, in_axes=in_axes)(vehicle, *rows)
@@ -235,7 +290,8 @@ def pass_gradient_batched(vehicle, velocities, durations, mean0, cov0, obstacles
         for i, value in zip(picked, values):
             new[i] = value
         risk = jax.vmap(lambda *a: _pass_one(*a, squarings, num_times, estimator,
-                                             log_failure, linearization),
+                                             log_failure, linearization, placement,
+                                             num_steps),
                         in_axes=axes)(*tree.unflatten(new))
         return jnp.sum(risk), risk
 
@@ -303,13 +359,18 @@ pass_differentiable.defjvp(_pass_jvp, symbolic_zeros=True)
 
 
 def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
-                     num_times: int = 301, initial_mean=None, initial_cov=None,
+                     num_times: int | None = None, initial_mean=None, initial_cov=None,
                      log_failure: bool = False, chunk_size: int = 4096,
-                     progress: bool | None = None, linearization: str = "mean"):
+                     progress: bool | None = None, linearization: str = "mean",
+                     placement: str = "adaptive", num_steps: int | None = None):
     """Probability that the vehicle's path touches no obstacle over the whole plan.
 
-    The moments on an even grid of ``num_times`` instants over each plan's duration give
-    the Gaussian position process; the estimators are described in
+    The moments give the Gaussian position process at ``num_times`` instants, placed
+    where the obstacles are (``placement="adaptive"``, default: the moments stepped on
+    an even grid of ``num_steps`` times and interpolated, the instants placed by the
+    mean path's encounters with the obstacles' edges, :mod:`uncertainty_jax._nodes`) or
+    on an even grid (``"uniform"``: the moments at every instant). The estimators are
+    described in
     :mod:`uncertainty_jax._estimators` (and in the README): ``"rice"`` (default,
     continuous-time crossings), ``"poisson"``, ``"marginal"`` (worst instant) and
     ``"union"`` (union bound over the grid).
@@ -327,13 +388,18 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
     - ``obstacles``: a list of :class:`Obstacle` (:class:`Segment`, :class:`Polygon`,
       :class:`Circle`; global frame).
     - ``estimator``: one of ``"rice"``, ``"poisson"``, ``"marginal"``, ``"union"``.
-    - ``num_times``: grid size (>= 3) for the time integral / the instants.
+    - ``num_times``: number of instants (>= 3) for the time integral; by default 81
+      (adaptive) or 301 (uniform).
+    - ``placement``: ``"adaptive"`` or ``"uniform"``, as above. The union bound sums over
+      the instants, so its value depends on where they are.
+    - ``num_steps``: adaptive only, the moments' even grid (>= 3; default 101).
     - ``initial_mean``, ``initial_cov``: as in :func:`propagate`.
     - ``log_failure``: return ``log(1 − P_pass)`` instead, accurate where ``P_pass ≈ 1``
       (use it as a risk objective for tuning).
     - ``chunk_size``: with concrete inputs, batches larger than this are processed in
       chunks of this many plans (one compiled program; memory stays bounded, about
-      ``chunk_size · num_times`` kB). Under ``jit`` the whole batch is one program.
+      ``chunk_size · (num_times + 2 num_steps)`` kB). Under ``jit`` the whole batch is
+      one program.
     - ``progress``: show a tqdm bar over the chunks; by default only when there are 8 or
       more of them.
     - ``linearization``: ``"mean"``, ``"sigma"`` (see :func:`propagate`) or
@@ -347,8 +413,17 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
     check_vehicle(vehicle, "pass_probability")
     if not isinstance(plan, Plan):
         raise TypeError(f"plan must be a uncertainty_jax.Plan, got {type(plan).__name__}")
+    check_placement(placement)
+    if num_steps is not None and placement == "uniform":
+        raise ValueError("num_steps applies to placement='adaptive' only; the uniform "
+                         "grid steps the moments at its num_times instants")
+    num_times = DEFAULT_NODES[placement] if num_times is None else num_times
+    num_steps = DEFAULT_STEPS if num_steps is None else num_steps
     obstacles = check_risk_arguments(obstacles, estimator, linearization, num_times,
                                      chunk_size)
+    if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) \
+            or num_steps < 3:
+        raise ValueError(f"num_steps must be an int >= 3, got {num_steps!r}")
     dtype = dtype_of(vehicle, plan.velocities, plan.durations,
                      *[leaf for ob in obstacles for leaf in jax.tree.leaves(ob)])
     mean0 = jnp.zeros((6,), dtype) if initial_mean is None else initial_mean
@@ -369,12 +444,14 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
         total = np.asarray(plan.durations, np.float64).sum(-1)
         if np.any(total <= 0):
             raise ValueError("every plan needs a positive total duration")
-    squarings = grid_squarings(vehicle, plan, num_times) or (DEFAULT_SQUARINGS,
-                                                             DEFAULT_SQUARINGS)
+    steps = num_times if placement == "uniform" else num_steps
+    squarings = grid_squarings(vehicle, plan, steps) or (DEFAULT_SQUARINGS,
+                                                         DEFAULT_SQUARINGS)
     obstacles = cast_obstacles(obstacles, dtype)
     kwargs = dict(squarings=squarings, dtype=jnp.dtype(dtype), num_times=int(num_times),
                   estimator=estimator, log_failure=bool(log_failure),
-                  linearization=linearization)
+                  linearization=linearization, placement=placement,
+                  num_steps=int(num_steps) if placement == "adaptive" else 0)
     size = int(np.prod(batch, dtype=np.int64))
     leaves = (plan.velocities, plan.durations, mean0, cov0) + tuple(jax.tree.leaves(vehicle))
     if size <= chunk_size or not _checks.is_concrete(*leaves):
