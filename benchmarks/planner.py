@@ -7,7 +7,8 @@ many unique plans in one call, and the chunked path for batches past memory.
 - Library risk: ``ManeuverLibrary.pass_probability`` (step tables computed once per
   trim, each distinct prefix of the sequences scored once) against the same sequences
   scored each alone from the same tables (the library's path before prefix sharing)
-  and against ``pass_probability`` on the equivalent plans, interleaved in one run: the
+  and against ``pass_probability`` on the equivalent plans (on its even grid, and with
+  its default placed instants), interleaved in one run: the
   9-trim library of the README (5 s each, all 9³ sequences; the same grid, so the
   results agree to the discretisation's rounding), the 20 random trims above
   (durations 2-12 s, 1000 sampled sequences; the grids differ) and a deep one (3 trims
@@ -118,8 +119,9 @@ def library_risk(uj, jax, vehicle, obstacles, random_library, quick):
     """``ManeuverLibrary.pass_probability`` (the sequences' distinct prefixes scored once
     each) against the same sequences scored each alone from the same step tables
     (``_library_risk.library_pass``, the library's path before prefix sharing) and
-    against ``pass_probability`` on their plans: medians of interleaved calls after one
-    warm-up call each."""
+    against ``pass_probability`` on their plans, on its even grid (``"plans"``, the
+    library's grid) and with its default placed instants (``"placed"``): medians of
+    interleaved calls after one warm-up call each."""
     trims = np.array([[u, 0.0, r] for u in (0.2, 0.3, 0.4) for r in (-0.25, 0.0, 0.25)])
     readme = uj.ManeuverLibrary(vehicle, trims, np.full(9, 5.0))
     deep = uj.ManeuverLibrary(vehicle, trims[3:6] * [1.0, 0.0, 0.6], np.full(3, 4.0))
@@ -133,7 +135,9 @@ def library_risk(uj, jax, vehicle, obstacles, random_library, quick):
         plans = lib.plan(seqs)
         calls = {"library": lambda: lib.pass_probability(seqs, obstacles),
                  "alone": lambda: each_alone(lib, seqs, obstacles),
-                 "plans": lambda: uj.pass_probability(vehicle, plans, obstacles)}
+                 "plans": lambda: uj.pass_probability(vehicle, plans, obstacles,
+                                                      placement="uniform"),
+                 "placed": lambda: uj.pass_probability(vehicle, plans, obstacles)}
         first, runs, out = {}, {k: [] for k in calls}, {}
         for key, fn in calls.items():
             start = time.perf_counter()
@@ -150,6 +154,8 @@ def library_risk(uj, jax, vehicle, obstacles, random_library, quick):
                       "library_us_per_plan": med["library"] / n * 1e6,
                       "alone_us_per_plan": med["alone"] / n * 1e6,
                       "plans_us_per_plan": med["plans"] / n * 1e6,
+                      "placed_us_per_plan": med["placed"] / n * 1e6,
+                      "speedup_over_placed": med["placed"] / med["library"],
                       "speedup": med["plans"] / med["library"],
                       "speedup_over_alone": med["alone"] / med["library"],
                       "first_call_library_seconds": first["library"],
@@ -162,7 +168,8 @@ def library_risk(uj, jax, vehicle, obstacles, random_library, quick):
         r = rows[name]
         print(f"library risk ({name}, {n} sequences of {seqs.shape[1]}): library "
               f"{r['library_us_per_plan']:.0f} µs/plan, each alone "
-              f"{r['alone_us_per_plan']:.0f}, plans {r['plans_us_per_plan']:.0f}: "
+              f"{r['alone_us_per_plan']:.0f}, plans {r['plans_us_per_plan']:.0f} (placed "
+              f"instants {r['placed_us_per_plan']:.0f}): "
               f"{r['speedup']:.2f}x the plans, {r['speedup_over_alone']:.2f}x alone; "
               f"max |diff| {r['max_abs_diff']:.1e} (alone {r['max_abs_diff_alone']:.1e}); "
               f"first calls {first['library']:.1f} / {first['alone']:.1f} / "
