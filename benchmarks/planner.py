@@ -117,11 +117,14 @@ def main(argv=None):
 
 def library_risk(uj, jax, vehicle, obstacles, random_library, quick):
     """``ManeuverLibrary.pass_probability`` (the sequences' distinct prefixes scored once
-    each) against the same sequences scored each alone from the same step tables
-    (``_library_risk.library_pass``, the library's path before prefix sharing) and
-    against ``pass_probability`` on their plans, on its even grid (``"plans"``, the
-    library's grid) and with its default placed instants (``"placed"``): medians of
-    interleaved calls after one warm-up call each."""
+    each) with its default placed instants (``"library"``, each maneuver's own) and on
+    its even grid (``"library_uniform"``), against the same sequences scored each alone
+    from the same step tables and instants (``_library_risk.library_pass``, the
+    library's path without prefix sharing), and against ``pass_probability`` on their
+    plans, on its even grid (``"plans"``, the uniform library's grid) and with its
+    default placed instants (``"placed"``): medians of interleaved calls after one
+    warm-up call each. The error columns are against ``pass_probability`` on an even
+    grid of 1201 times."""
     trims = np.array([[u, 0.0, r] for u in (0.2, 0.3, 0.4) for r in (-0.25, 0.0, 0.25)])
     readme = uj.ManeuverLibrary(vehicle, trims, np.full(9, 5.0))
     deep = uj.ManeuverLibrary(vehicle, trims[3:6] * [1.0, 0.0, 0.6], np.full(3, 4.0))
@@ -134,6 +137,8 @@ def library_risk(uj, jax, vehicle, obstacles, random_library, quick):
     for name, lib, seqs in cases:
         plans = lib.plan(seqs)
         calls = {"library": lambda: lib.pass_probability(seqs, obstacles),
+                 "library_uniform": lambda: lib.pass_probability(seqs, obstacles,
+                                                                 placement="uniform"),
                  "alone": lambda: each_alone(lib, seqs, obstacles),
                  "plans": lambda: uj.pass_probability(vehicle, plans, obstacles,
                                                       placement="uniform"),
@@ -148,48 +153,73 @@ def library_risk(uj, jax, vehicle, obstacles, random_library, quick):
                 start = time.perf_counter()
                 jax.block_until_ready(fn())
                 runs[key].append(time.perf_counter() - start)
+        fine = np.asarray(uj.pass_probability(vehicle, plans, obstacles, placement="uniform",
+                                              num_times=1201))
         med = {k: float(np.median(v)) for k, v in runs.items()}
         n = int(seqs.shape[0])
+
+        def err(key, q=None):
+            e = np.abs(out[key] - fine)
+            return float(np.nanmax(e) if q is None else np.nanquantile(e, q))
+
         rows[name] = {"sequences": n, "maneuvers": int(seqs.shape[1]),
                       "library_us_per_plan": med["library"] / n * 1e6,
+                      "library_uniform_us_per_plan": med["library_uniform"] / n * 1e6,
                       "alone_us_per_plan": med["alone"] / n * 1e6,
                       "plans_us_per_plan": med["plans"] / n * 1e6,
                       "placed_us_per_plan": med["placed"] / n * 1e6,
                       "speedup_over_placed": med["placed"] / med["library"],
                       "speedup": med["plans"] / med["library"],
+                      "speedup_uniform": med["plans"] / med["library_uniform"],
                       "speedup_over_alone": med["alone"] / med["library"],
                       "first_call_library_seconds": first["library"],
+                      "first_call_library_uniform_seconds": first["library_uniform"],
                       "first_call_alone_seconds": first["alone"],
                       "first_call_plans_seconds": first["plans"],
-                      "max_abs_diff": float(np.nanmax(np.abs(out["library"] - out["plans"]))),
+                      "first_call_placed_seconds": first["placed"],
+                      # Same grid (equal durations): the uniform library against the plans.
+                      "max_abs_diff": float(np.nanmax(np.abs(out["library_uniform"]
+                                                             - out["plans"]))),
                       "max_abs_diff_alone": float(np.nanmax(np.abs(out["library"]
                                                                    - out["alone"]))),
+                      "error_vs_1201": {k: {"max": err(k), "p99": err(k, 0.99)}
+                                        for k in ("library", "library_uniform", "plans",
+                                                  "placed")},
                       "finite": bool(np.all(np.isfinite(out["library"])))}
         r = rows[name]
-        print(f"library risk ({name}, {n} sequences of {seqs.shape[1]}): library "
-              f"{r['library_us_per_plan']:.0f} µs/plan, each alone "
-              f"{r['alone_us_per_plan']:.0f}, plans {r['plans_us_per_plan']:.0f} (placed "
-              f"instants {r['placed_us_per_plan']:.0f}): "
-              f"{r['speedup']:.2f}x the plans, {r['speedup_over_alone']:.2f}x alone; "
-              f"max |diff| {r['max_abs_diff']:.1e} (alone {r['max_abs_diff_alone']:.1e}); "
-              f"first calls {first['library']:.1f} / {first['alone']:.1f} / "
-              f"{first['plans']:.1f} s", flush=True)
+        e = r["error_vs_1201"]
+        print(f"library risk ({name}, {n} sequences of {seqs.shape[1]}), µs/plan: library "
+              f"{r['library_us_per_plan']:.0f} (uniform {r['library_uniform_us_per_plan']:.0f}"
+              f"), each alone {r['alone_us_per_plan']:.0f}, plans "
+              f"{r['plans_us_per_plan']:.0f} (placed {r['placed_us_per_plan']:.0f}): "
+              f"{r['speedup_over_placed']:.2f}x placed, {r['speedup']:.2f}x plans, "
+              f"{r['speedup_over_alone']:.2f}x alone; |library - alone| "
+              f"{r['max_abs_diff_alone']:.1e}, |uniform library - plans| "
+              f"{r['max_abs_diff']:.1e}; vs 1201 max/p99: "
+              + ", ".join(f"{k} {v['max']:.4f}/{v['p99']:.4f}" for k, v in e.items())
+              + f"; first calls {first['library']:.1f} / {first['alone']:.1f} / "
+              f"{first['plans']:.1f} / {first['placed']:.1f} s", flush=True)
     return rows
 
 
 def each_alone(library, seqs, obstacles):
-    """The library's sequences scored each alone from its step tables (the scan over all
-    of a sequence's steps, ``_library_risk.library_pass``), 301 times."""
+    """The library's sequences scored each alone from its step tables and with its
+    default instants (the scan over a sequence's maneuvers, ``_library_risk.library_pass``)."""
     import jax.numpy as jnp
 
-    from uncertainty_jax._library_risk import library_pass, steps_per_maneuver
+    from uncertainty_jax._library import LIBRARY_NODES
+    from uncertainty_jax._library_risk import (library_pass, nodes_per_maneuver,
+                                               steps_per_maneuver)
+    from uncertainty_jax._nodes import DEFAULT_STEPS
     from uncertainty_jax._obstacles import cast_obstacles
 
-    tables = library._tables[steps_per_maneuver(301, seqs.shape[-1])]
+    num = seqs.shape[-1]
+    tables = library._tables[steps_per_maneuver(DEFAULT_STEPS, num)]
     return library_pass(library.vehicle, tables, jnp.asarray(library.velocities),
                         jnp.asarray(seqs), jnp.zeros(6), jnp.zeros((6, 6)),
                         cast_obstacles(obstacles, jnp.float64), estimator="rice",
-                        log_failure=False, linearization="mean")
+                        log_failure=False, linearization="mean",
+                        nodes=nodes_per_maneuver(LIBRARY_NODES["adaptive"], num))
 
 
 def chunked(uj, vehicle, obstacles, n, out_path):

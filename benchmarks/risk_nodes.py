@@ -5,6 +5,9 @@ Two parts, both with the default (extended) moments and the Rice estimator:
 - accuracy: on the 13 scenarios of the fidelity benchmark (``_fidelity_scenarios``),
   each configuration against an even grid of 1201 times (the moments stepped at each),
   the discretisation's reference; ``u301`` is the even grid that was the default before;
+- accuracy on many plans: 1000 plans sampled from ``planner.py``'s random library,
+  against its wall and square, each configuration's largest and 99th-percentile error
+  against 1201 even times;
 - cost: random plans (``--batch``) against the Table I wall and a triangle, medians of
   ``--repeat`` interleaved calls after one warm-up each (first calls recorded), with
   final-time ``propagate`` on the same plans in the same run for scale.
@@ -66,6 +69,23 @@ def main(argv=None):
     worst = {k: max(abs(r[k]) for r in rows) for k in configs}
     print("largest |error| against 1201 even times:", {k: round(v, 4) for k, v in worst.items()})
 
+    # Accuracy on many plans: planner.py's random library (the same seeds), 1000 sampled
+    # sequences of 3, against planner.py's wall and square.
+    library_plans = planner_plans(uj, jax, 64 if args.quick else 1000)
+    vehicle = uj.towing_tank()
+    obstacles = [uj.Segment([2.0, -1.5], [2.0, -0.5]),
+                 uj.Polygon([[3.0, 0.5], [3.5, 0.5], [3.5, 1.0], [3.0, 1.0]])]
+    fine = np.asarray(uj.pass_probability(vehicle, library_plans, obstacles,
+                                          placement="uniform", num_times=1201))
+    many = {}
+    for key, kw in configs.items():
+        e = np.abs(np.asarray(uj.pass_probability(vehicle, library_plans, obstacles, **kw))
+                   - fine)
+        many[key] = {"max": float(np.max(e)), "p99": float(np.quantile(e, 0.99)),
+                     "p90": float(np.quantile(e, 0.9))}
+    print(f"{fine.shape[0]} library plans, |error| against 1201 even times (max / p99):",
+          {k: f"{v['max']:.4f} / {v['p99']:.4f}" for k, v in many.items()}, flush=True)
+
     # Cost, interleaved.
     n = 64 if args.quick else args.batch
     rng = np.random.default_rng(0)
@@ -98,7 +118,19 @@ def main(argv=None):
         print(f"{k:24s} {c['us_per_plan']:8.1f} µs/plan  {c['vs_propagate']:6.1f}× propagate"
               f"  {c['vs_u301']:5.2f}× u301  first call {c['first_call_s']:.1f} s")
     write_json(args.out, {"environment": environment(dtype), "batch": n,
-                          "accuracy": rows, "largest_error": worst, "cost": cost})
+                          "accuracy": rows, "largest_error": worst,
+                          "library_plans": {"plans": int(fine.shape[0]), "error": many},
+                          "cost": cost})
+
+
+def planner_plans(uj, jax, n):
+    """``n`` plans of 3 maneuvers sampled from ``planner.py``'s random library of 20
+    trims (its seeds)."""
+    from _common import random_plans
+
+    vel, dur = random_plans(np.random.default_rng(0), 20, m=1)
+    library = uj.ManeuverLibrary(uj.towing_tank(), vel[:, 0], dur[:, 0])
+    return library.plan(np.asarray(library.sample(jax.random.key(5), n, 3)))
 
 
 if __name__ == "__main__":

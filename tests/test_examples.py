@@ -168,6 +168,9 @@ def test_planner_benchmark_quick(tmp_path):
     # Same grid (equal durations): the library's P_pass is the plans' to rounding.
     assert data["library_risk"]["readme"]["max_abs_diff"] < 1e-3
     assert all(row["finite"] and row["speedup"] > 0 for row in data["library_risk"].values())
+    # Shared prefixes or each sequence alone, the same instants: the same values.
+    assert all(row["max_abs_diff_alone"] < 1e-9 for row in data["library_risk"].values())
+    assert data["library_risk"]["readme"]["error_vs_1201"]["library"]["max"] < 5e-3
 
 
 @pytest.mark.slow

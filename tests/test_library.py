@@ -113,7 +113,8 @@ def test_pass_probability_from_step_tables_equals_propagate_on_its_grid(tank, un
     # Durations 4-7 s, so the grid is uneven; 61 times: 20 steps per maneuver.
     seqs = np.array([[0, 1, 2], [3, 3, 0], [0, 2, 1], [1, 0, 3]])
     got = np.asarray(uneven.pass_probability(seqs, OBSTACLES, num_times=61,
-                                             linearization=linearization))
+                                             linearization=linearization,
+                                             placement="uniform"))
     want = np.array([_on_library_grid(tank, uneven, s, 61, linearization) for s in seqs])
     assert np.all((want > 0.5) & (want < 0.999)), want  # the obstacles are in play
     # The closed form is exact at any time; the extended propagation's partial steps to
@@ -121,22 +122,26 @@ def test_pass_probability_from_step_tables_equals_propagate_on_its_grid(tank, un
     tol = 1e-9 if linearization == "reference" else 2e-3
     np.testing.assert_allclose(got, want, atol=tol)
     assert len(uneven._tables) == 1  # the step tables of n = 20, computed once
-    uneven.pass_probability(seqs[:2], OBSTACLES, num_times=61)
+    uneven.pass_probability(seqs[:2], OBSTACLES, num_times=61, placement="uniform")
     assert len(uneven._tables) == 1
 
 
-def _scored(library, seqs, obstacles, num_times, path, **kw):
+def _scored(library, seqs, obstacles, num_times, path, nodes=None, **kw):
     """The library's sequences scored through their shared prefixes (``path="tree"``,
     ``_library_risk.tree_pass``) or each alone (``"alone"``: the scan over all of a
-    sequence's steps and the estimator on its whole grid, ``library_pass``)."""
+    sequence's steps and the estimator on its whole grid, ``library_pass``); on the
+    grid of ``num_times`` (``nodes=None``), or with ``num_times`` as the knots and
+    ``nodes`` placed instants per maneuver."""
     from uncertainty_jax._library_risk import library_pass, steps_per_maneuver, tree_pass
     from uncertainty_jax._obstacles import cast_obstacles
 
-    library.pass_probability(seqs[:1], obstacles, num_times=num_times)  # the tables
+    library.pass_probability(seqs[:1], obstacles, num_times=num_times,
+                             placement="uniform")  # the tables
     tables = library._tables[steps_per_maneuver(num_times, seqs.shape[-1])]
     mean0 = jnp.asarray(kw.pop("initial_mean", np.zeros(6)), jnp.float64)
     cov0 = jnp.asarray(kw.pop("initial_cov", np.zeros((6, 6))), jnp.float64)
-    kw = dict(dict(estimator="rice", log_failure=False, linearization="mean"), **kw)
+    kw = dict(dict(estimator="rice", log_failure=False, linearization="mean"), nodes=nodes,
+              **kw)
     fn = tree_pass if path == "tree" else library_pass
     return np.asarray(fn(library.vehicle, tables, jnp.asarray(library.velocities),
                          seqs if path == "tree" else jnp.asarray(seqs), mean0, cov0,
@@ -170,13 +175,23 @@ def test_pass_probability_through_shared_prefixes_equals_each_sequence_alone(
         np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
     # The method takes either path (here the tree's, which saves work: 128 prefixes
     # against 129 maneuvers), with the same values.
-    public = uneven.pass_probability(seqs, obstacles, num_times=64,
+    public = uneven.pass_probability(seqs, obstacles, num_times=64, placement="uniform",
                                      **{k: v for k, v in kw.items()})
+    np.testing.assert_allclose(np.asarray(public), want, rtol=1e-10, atol=1e-12)
+    # The placed instants (the default): 31 knots, 15 instants per maneuver, the same
+    # both ways, and what the method gives.
+    got = _scored(uneven, seqs, obstacles, 31, "tree", nodes=15, **kw)
+    want = _scored(uneven, seqs, obstacles, 31, "alone", nodes=15, **kw)
+    assert np.all(np.isfinite(want)) and np.ptp(want) > 0.1, want
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+    public = uneven.pass_probability(seqs, obstacles, num_times=45, num_steps=31, **kw)
     np.testing.assert_allclose(np.asarray(public), want, rtol=1e-10, atol=1e-12)
     # Invalid moments (a mean heading error past π/2 at the start) give NaN.
     bad = dict(kw, initial_mean=np.array([0.0, 0.0, 0.0, 0.0, 0.0, 2.0]))
     if linearization != "reference":
         assert np.all(np.isnan(_scored(uneven, seqs, obstacles, 61, "tree", **bad)))
+        assert np.all(np.isnan(_scored(uneven, seqs, obstacles, 31, "alone", nodes=15,
+                                       **bad)))
 
 
 @pytest.mark.slow
@@ -187,17 +202,63 @@ def test_pass_probability_equal_durations_is_the_plans_grid(tank):
     library = uj.ManeuverLibrary(tank, trims, np.full(6, 5.0))
     seqs = library.enumerate(3)
     obstacles = [uj.Segment([3.0, 0.3], [3.0, 2.5]), OBSTACLES[1]]
-    got = np.asarray(library.pass_probability(seqs, obstacles))
+    got = np.asarray(library.pass_probability(seqs, obstacles, placement="uniform"))
     want = np.asarray(uj.pass_probability(tank, library.plan(seqs), obstacles,
                                           placement="uniform"))
     assert np.ptp(want) > 0.5
     np.testing.assert_allclose(got, want, atol=1e-4)
     # Chunks (the last padded) equal one call; batch axes are kept. (Chunks of 100, like
     # the 216, go through their prefixes.)
-    chunked = library.pass_probability(seqs.reshape(6, 36, 3), obstacles, chunk_size=100)
+    chunked = library.pass_probability(seqs.reshape(6, 36, 3), obstacles, chunk_size=100,
+                                       placement="uniform")
     assert chunked.shape == (6, 36)
     np.testing.assert_allclose(np.asarray(chunked).ravel(), got, rtol=1e-12)
     # Derivatives with respect to an obstacle, against central differences.
+    near = seqs[np.flatnonzero((got > 0.2) & (got < 0.98))[:4]]
+    assert near.shape == (4, 3)
+
+    def total(y):
+        wall = uj.Segment(jnp.stack([3.0, y]), jnp.stack([3.0, 2.5]))
+        return jnp.sum(library.pass_probability(near, [wall, OBSTACLES[1]],
+                                                placement="uniform"))
+
+    fd = (total(0.3 + 1e-5) - total(0.3 - 1e-5)) / 2e-5
+    np.testing.assert_allclose(jax.grad(total)(0.3), fd, rtol=1e-5)
+    # float32 library.
+    tank32 = jax.tree.map(lambda y: jnp.asarray(y, jnp.float32), tank)
+    lib32 = uj.ManeuverLibrary(tank32, trims.astype(np.float32), np.full(6, 5.0, np.float32))
+    p32 = np.asarray(lib32.pass_probability(seqs[:20], obstacles, placement="uniform"))
+    assert p32.dtype == np.float32
+    np.testing.assert_allclose(p32, got[:20], atol=3e-3)
+
+
+def test_pass_probability_placed_instants_follow_a_fine_grid(tank):
+    # The default: each maneuver's own instants, placed by its encounters, against an
+    # even grid of 1201 times through pass_probability (nothing shared with the library's
+    # tables, prefixes or pieces).
+    trims = np.array([[u, 0.0, r] for u in (0.2, 0.4) for r in (-0.25, 0.0, 0.25)])
+    library = uj.ManeuverLibrary(tank, trims, np.full(6, 5.0))
+    seqs = library.enumerate(3)
+    obstacles = [uj.Segment([3.0, 0.3], [3.0, 2.5]), OBSTACLES[1]]
+    got = np.asarray(library.pass_probability(seqs, obstacles))
+    fine = np.asarray(uj.pass_probability(tank, library.plan(seqs), obstacles,
+                                          placement="uniform", num_times=1201))
+    assert np.ptp(fine) > 0.5
+    np.testing.assert_allclose(got, fine, atol=3e-3)
+    assert np.quantile(np.abs(got - fine), 0.95) < 5e-4
+    # Each sequence alone (under jit: no prefixes to find) gives the same values.
+    alone = jax.jit(lambda s: library.pass_probability(s, obstacles))(jnp.asarray(seqs[:8]))
+    np.testing.assert_allclose(np.asarray(alone), got[:8], rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_pass_probability_placed_instants_derivatives_and_float32(tank):
+    trims = np.array([[u, 0.0, r] for u in (0.2, 0.4) for r in (-0.25, 0.0, 0.25)])
+    library = uj.ManeuverLibrary(tank, trims, np.full(6, 5.0))
+    seqs = library.enumerate(3)
+    obstacles = [uj.Segment([3.0, 0.3], [3.0, 2.5]), OBSTACLES[1]]
+    got = np.asarray(library.pass_probability(seqs, obstacles))
+    # Derivatives with respect to an obstacle, the instants' motion included.
     near = seqs[np.flatnonzero((got > 0.2) & (got < 0.98))[:4]]
     assert near.shape == (4, 3)
 
@@ -207,7 +268,7 @@ def test_pass_probability_equal_durations_is_the_plans_grid(tank):
 
     fd = (total(0.3 + 1e-5) - total(0.3 - 1e-5)) / 2e-5
     np.testing.assert_allclose(jax.grad(total)(0.3), fd, rtol=1e-5)
-    # float32 library.
+    # float32.
     tank32 = jax.tree.map(lambda y: jnp.asarray(y, jnp.float32), tank)
     lib32 = uj.ManeuverLibrary(tank32, trims.astype(np.float32), np.full(6, 5.0, np.float32))
     p32 = np.asarray(lib32.pass_probability(seqs[:20], obstacles))
@@ -225,6 +286,12 @@ def test_pass_probability_bad_input(library):
         library.pass_probability(seqs, OBSTACLES, num_times=2)
     with pytest.raises(ValueError, match="chunk_size"):
         library.pass_probability(seqs, OBSTACLES, chunk_size=0)
+    with pytest.raises(ValueError, match="placement must be one of"):
+        library.pass_probability(seqs, OBSTACLES, placement="even")
+    with pytest.raises(ValueError, match="num_steps"):
+        library.pass_probability(seqs, OBSTACLES, num_steps=2)
+    with pytest.raises(ValueError, match="num_steps applies"):
+        library.pass_probability(seqs, OBSTACLES, num_steps=51, placement="uniform")
     with pytest.raises(ValueError, match="initial_cov"):
         library.pass_probability(seqs, OBSTACLES, initial_cov=np.eye(3))
     with pytest.raises(ValueError, match=r"in \[0, 5\]"):

@@ -135,7 +135,8 @@ def test_obstacle_lists_combine_as_their_members(tank, paper):
     # program for all); against each obstacle alone: Rice's P_pass is the product of the
     # members' (obstacles are taken as independent), in any order, and the union bound's
     # failure is the sum of the members'.
-    mom = uj.propagate(tank, paper, np.linspace(0.0, float(paper.total_duration), 101))
+    mom = uj.propagate(tank, paper, np.linspace(0.0, float(paper.total_duration), 101),
+                       linearization="mean")  # the estimators' default linearisation
     single = [float(uj.pass_probability_from_moments(mom, paper, [ob])) for ob in SPREAD]
     assert all(0.9 < x < 1.0 for x in single[:2])
     for obs in (SPREAD, SPREAD[::-1]):

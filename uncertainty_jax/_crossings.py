@@ -17,7 +17,7 @@ moments ``ē₀, Σ₀`` (:func:`position_moments`). This module holds what the 
   Tech. J. 23-24, 1944-45; H. Cramér & M. R. Leadbetter, *Stationary and Related
   Stochastic Processes*, 1967, ch. 10, for the non-stationary form);
 - :func:`segment_first_crossings`: a wall's first touches, from a balance of the
-  untouched paths on either side of its line;
+  touched paths on either side of its line;
 - :func:`region_probability`, :func:`log_exit_bound` (:func:`log_beyond_lines`): the
   probability of being inside a convex region, and a cheap bound on that of being
   outside;
@@ -50,7 +50,13 @@ def position_moments(mean, cov, reference, nu_r, jitter, about_mean=False):
     The position ``p = r + J(ψ_r) e_xy`` is linear in the local error. The velocity
     ``ṗ = J(ψ_r) R(ψ_e)(ν_r + ν_e)_xy`` is linearised: about the reference, ``e₀ = 0``
     (the paper's model, ``ṗ ≈ J(ψ_r)[ν_r + ν_e + ψ_e (−v_r, u_r)]_xy``), or, with
-    ``about_mean``, about the mean error (the extended propagation).
+    ``about_mean``, about the mean error (the extended propagation), its mean then taken
+    to second order, ``v(ē) + ½ tr(∂²v Σ)`` (the Hessian by autodiff), as the extended
+    propagation takes the drift's (:func:`._extended.curvature_drift`). With the first
+    order alone the velocity's mean was not the derivative of the position's: the
+    crossings of a line then did not add up to the change of ``P(s > 0)`` (0.008 short
+    on the paper plan's wall X = 4.45 m, 10⁻³ with the second order; 7·10⁻⁶ about the
+    reference, where the process is linear).
     """
     c, s = jnp.cos(reference[:, 2]), jnp.sin(reference[:, 2])
     rot = jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)  # (K, 2, 2)
@@ -61,7 +67,10 @@ def position_moments(mean, cov, reference, nu_r, jitter, about_mean=False):
     sel_p = jnp.stack([jnp.stack([zero, zero, zero, one, zero, zero], -1),
                        jnp.stack([zero, zero, zero, zero, one, zero], -1)], -2)
     if about_mean:
-        vel = jax.vmap(local_velocity)(nu_r, mean)
+        # E[v(e)] to second order, v(ē) + ½ tr(∂²v Σ) (see above).
+        hess = jax.vmap(jax.hessian(local_velocity, argnums=1))(nu_r, mean)  # (K, 2, 6, 6)
+        vel = jax.vmap(local_velocity)(nu_r, mean) + 0.5 * jnp.sum(
+            hess * cov[:, None], axis=(-2, -1))
         sel_v = jax.vmap(jax.jacfwd(local_velocity, argnums=1))(nu_r, mean)
     else:
         vel = nu_r[:, :2]
@@ -262,13 +271,23 @@ def segment_terms(m, p, a, u, n, length):
 
 def segment_first_crossings(rates, s_plus, s_minus, weights):
     """log of the per-time rate of first touches of a wall, by a balance of the paths
-    that have touched nothing on either side of its line (per time, (K,)), from
+    that have touched it on either side of its line (per time, (K,)), from
     :func:`segment_terms`.
 
-    ``U±`` (untouched, on the ± side) change by the crossings of the line: through the
-    wall (a touch: removed) or around its ends (a change of side). Of the paths that
-    cross at a time, the untouched share is taken as ``U±/S±`` with ``S± = P(s ≷ 0)``
-    (mixing within a side). Returns ``log(first touches_k / w_k)``.
+    ``T±`` (touched, on the ± side) grow by the crossings through the wall (every path
+    that crosses it is touched, and on the far side after) and move with the crossings
+    of the line around its ends (a change of side). Of the paths that cross at a time,
+    the touched share is taken as ``T±/S±`` with ``S± = P(s ≷ 0)`` (mixing within a
+    side), and the untouched ``1 − T±/S±``; the first touches are the crossings through
+    the wall of untouched paths. Returns ``log(first touches_k / w_k)``.
+
+    The balance is kept of the touched paths, not of the untouched ones
+    (``U± = S± − T±``): then it is exact however coarse the nodes, until the first touch.
+    A balance of ``U±`` integrates the line's crossings and compares them with ``S±``,
+    which is exact at each node; on coarse nodes the difference, the quadrature error
+    of crossings far from the wall, reads as touched paths. It was 0.12 in ν (P_pass
+    0.058 optimistic) for a mean path that runs along the wall's line 2.5 m past its end
+    before it meets the wall, on 81 placed instants.
     """
     dtype = rates.dtype
     h = jnp.exp(rates + jnp.log(weights)[:, None]).T
@@ -276,32 +295,34 @@ def segment_first_crossings(rates, s_plus, s_minus, weights):
     out_up, out_down = h[2] + h[4], h[3] + h[5]
     tiny = jnp.finfo(dtype).tiny
 
-    def share(untouched, side):
-        # U/S, 1 where the side is (all but) empty. The double where, and a threshold
-        # whose square is still a normal number, keep the derivative −U/S² finite.
+    def untouched(touched, side):
+        # 1 − T/S, 1 where the side is (all but) empty. The double where, and a threshold
+        # whose square is still a normal number, keep the derivative T/S² finite.
         empty = side < 1e3 * jnp.sqrt(tiny)
-        return jnp.where(empty, 1.0, jnp.clip(untouched / jnp.where(empty, 1.0, side),
+        return jnp.where(empty, 1.0, jnp.clip(1.0 - touched / jnp.where(empty, 1.0, side),
                                               0.0, 1.0))
 
-    def update(u_plus, u_minus, r_plus, r_minus, up, dn, oup, odn):
-        return (jnp.maximum(u_plus - r_plus * (dn + odn) + r_minus * oup, 0.0),
-                jnp.maximum(u_minus - r_minus * (up + oup) + r_plus * odn, 0.0))
+    def update(t_plus, t_minus, r_plus, r_minus, up, dn, oup, odn):
+        return (jnp.maximum(t_plus + up - (1.0 - r_plus) * (dn + odn)
+                            + (1.0 - r_minus) * oup, 0.0),
+                jnp.maximum(t_minus + dn - (1.0 - r_minus) * (up + oup)
+                            + (1.0 - r_plus) * odn, 0.0))
 
     def step(carry, x):
         # Explicit midpoint over the node's share of time: the shares at the start give
         # a predictor, the shares halfway the update (second order in the spacing; the
         # shares at the start alone, first order, were 0.006 off on a short wall whose
         # two ends the mean passes at 301 times, and 0.0001 at 1201).
-        u_plus, u_minus = carry
+        t_plus, t_minus = carry
         sp, sm, up, dn, oup, odn = x
-        p_plus, p_minus = update(u_plus, u_minus, share(u_plus, sp), share(u_minus, sm),
-                                 up, dn, oup, odn)
-        r_plus = share(0.5 * (u_plus + p_plus), sp)
-        r_minus = share(0.5 * (u_minus + p_minus), sm)
-        u_plus, u_minus = update(u_plus, u_minus, r_plus, r_minus, up, dn, oup, odn)
-        return (u_plus, u_minus), (r_plus, r_minus)
+        p_plus, p_minus = update(t_plus, t_minus, untouched(t_plus, sp),
+                                 untouched(t_minus, sm), up, dn, oup, odn)
+        r_plus = untouched(0.5 * (t_plus + p_plus), sp)
+        r_minus = untouched(0.5 * (t_minus + p_minus), sm)
+        t_plus, t_minus = update(t_plus, t_minus, r_plus, r_minus, up, dn, oup, odn)
+        return (t_plus, t_minus), (r_plus, r_minus)
 
-    init = (s_plus[0], s_minus[0])
+    init = (jnp.zeros_like(s_plus[0]), jnp.zeros_like(s_minus[0]))
     _, (r_plus, r_minus) = jax.lax.scan(step, init, (s_plus, s_minus, span_up, span_down,
                                                      out_up, out_down))
     # In log space, so that a far wall's tiny rates stay exact (log_failure).

@@ -24,7 +24,7 @@ names that :func:`pass_probability` accepts to instances:
   A wall is touched from either side, and a path can reach its far side around an end
   without touching it (a short wall inside a turn), or touch it, come back and touch it
   again (a long wall alongside). So for a wall ``ν`` counts *first* touches, from a
-  balance of the untouched paths on each side of its line
+  balance of the touched paths on each side of its line
   (:func:`._crossings.segment_first_crossings`).
 - ``"poisson"`` (:class:`Crossings` with ``poisson=True``): the classical out-crossing
   approximation of structural reliability (O. Ditlevsen & H. O. Madsen, *Structural
@@ -124,7 +124,7 @@ class Crossings(Estimator):
 
     Per time (:meth:`per_time`): the crossing intensities of every edge, and the terms
     of the caps; per path (:meth:`per_path`): a wall's side along the mean path and its
-    balance of untouched paths, the time integrals and the caps' least value."""
+    balance of touched paths, the time integrals and the caps' least value."""
 
     def __init__(self, poisson: bool = False):
         self.poisson = bool(poisson)

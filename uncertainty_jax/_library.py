@@ -26,9 +26,11 @@ import numpy as np
 from . import _checks
 from ._batching import host_squarings, in_chunks
 from ._dynamics import dtype_of, error_dynamics, hurwitz
-from ._library_risk import library_pass, score_sequences, step_tables, steps_per_maneuver
+from ._library_risk import (library_pass, nodes_per_maneuver, score_sequences, step_tables,
+                            steps_per_maneuver)
 from ._linalg import congruence, mv
 from ._moments import RESULTS, Moments, result_code
+from ._nodes import DEFAULT_STEPS, check_placement
 from ._obstacles import cast_obstacles
 from ._plan import Plan, arc, compose
 from ._propagate import propagate
@@ -155,19 +157,29 @@ class ManeuverLibrary:
         return _compose_final(self._ops, self.velocities, seq)
 
     def pass_probability(self, sequences, obstacles, *, estimator: str = "rice",
-                         num_times: int = 301, initial_mean=None, initial_cov=None,
+                         num_times: int | None = None, initial_mean=None, initial_cov=None,
                          log_failure: bool = False, chunk_size: int = 4096,
-                         progress: bool | None = None, linearization: str = "mean"):
+                         progress: bool | None = None, linearization: str = "mean",
+                         placement: str = "adaptive", num_steps: int | None = None):
         """P_pass of the plans that ``sequences`` (..., M) stand for, from operators
         computed once per trim (:mod:`uncertainty_jax._library_risk`).
 
-        The arguments are those of :func:`pass_probability`, with two differences:
+        The arguments are those of :func:`pass_probability`, with these differences:
 
-        - the grid: every maneuver is cut into ``n = ⌈(num_times − 1)/M⌉`` equal steps
-          (``T_l / n`` for trim ``l``), so there are ``M·n + 1`` grid times, evenly
-          spaced where the trims' durations are equal (then the grid of
-          :func:`pass_probability`), and the trapezoid rule on them. The step tables are
-          computed on the first call for each ``n`` and kept;
+        - the moments: every maneuver is cut into ``n`` equal steps (``T_l / n`` for
+          trim ``l``), ``n = ⌈(num_steps − 1)/M⌉`` (adaptive, ``num_steps`` 101 by
+          default) or ``⌈(num_times − 1)/M⌉`` (uniform). The step tables are computed
+          on the first call for each ``n`` and kept;
+        - the instants, ``placement="adaptive"`` (default): each maneuver has
+          ``⌈num_times/M⌉`` instants of its own (``num_times`` 121 by default), placed
+          within it by its encounters (:mod:`uncertainty_jax._nodes`, with the
+          maneuver's step ends as knots), both limits kept at a maneuver end, each with
+          the trapezoid weight of its side. A plan's instants cannot move between its
+          maneuvers, as :func:`pass_probability`'s do, so that sequences with a common
+          beginning can share them; hence more of them than its 81;
+        - ``placement="uniform"``: the ``M·n + 1`` step ends, evenly spaced where the
+          trims' durations are equal (then the grid of :func:`pass_probability` with
+          ``placement="uniform"``), and the trapezoid rule on them;
         - ``initial_mean`` (6,) and ``initial_cov`` (6, 6) are shared by all sequences.
 
         Sequences that begin alike share the work of their common maneuvers: each
@@ -180,8 +192,17 @@ class ManeuverLibrary:
         or a trim cannot be held. Differentiable with respect to the obstacles.
         """
         seq = self._check(sequences)
+        check_placement(placement)
+        if num_steps is not None and placement == "uniform":
+            raise ValueError("num_steps applies to placement='adaptive' only; the uniform "
+                             "grid steps the moments at its num_times instants")
+        num_times = LIBRARY_NODES[placement] if num_times is None else num_times
+        num_steps = DEFAULT_STEPS if num_steps is None else num_steps
         obstacles = check_risk_arguments(obstacles, estimator, linearization, num_times,
                                          chunk_size)
+        if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) \
+                or num_steps < 3:
+            raise ValueError(f"num_steps must be an int >= 3, got {num_steps!r}")
         dtype = dtype_of(self.vehicle, self.velocities, self.durations)
         velocities = self.velocities.astype(dtype)
         mean0 = jnp.zeros((6,), dtype) if initial_mean is None else initial_mean
@@ -190,7 +211,12 @@ class ManeuverLibrary:
         cov0 = _checks.as_float_array(cov0, "initial_cov", (6, 6)).astype(dtype)
         _checks.check_finite(mean0, "initial_mean")
         _checks.check_symmetric_psd(cov0, "initial_cov")
-        steps = steps_per_maneuver(num_times, seq.shape[-1])
+        num = seq.shape[-1]
+        if placement == "uniform":
+            steps, nodes = steps_per_maneuver(num_times, num), None
+        else:
+            steps, nodes = steps_per_maneuver(num_steps, num), nodes_per_maneuver(num_times,
+                                                                                  num)
         if steps not in self._tables:
             self._tables[steps] = step_tables(
                 self.vehicle, velocities, self.durations.astype(dtype), steps=steps,
@@ -201,7 +227,7 @@ class ManeuverLibrary:
         flat = seq.reshape((-1, seq.shape[-1]))
         size = flat.shape[0]
         kwargs = dict(estimator=estimator, log_failure=bool(log_failure),
-                      linearization=linearization)
+                      linearization=linearization, nodes=nodes)
         if not _checks.is_concrete(flat):  # traced: no prefixes to find on the host
             out = library_pass(self.vehicle, tables, velocities, flat, mean0, cov0,
                                obstacles, **kwargs)
@@ -216,6 +242,10 @@ class ManeuverLibrary:
             return score(host).reshape(batch)
         out = in_chunks(size, chunk_size, progress, lambda take: score(host[take]), dtype)
         return jnp.asarray(out.reshape(batch))
+
+
+#: The library's default numbers of instants per sequence, per placement.
+LIBRARY_NODES = {"adaptive": 121, "uniform": 301}
 
 
 @functools.partial(jit, static_argnames="squarings")

@@ -16,10 +16,21 @@ steps, ``h_l = T_l / n`` for trim ``l``, so that
 - the reference poses on the grid are each trim's precomputed arcs ``arc(ν_l, k h_l)``
   composed with the maneuver's start pose (5).
 
-The risk grid is the ``M·n + 1`` step ends; the time integral is the trapezoid rule on
-it (uneven where the trims' durations differ). With equal durations it is the grid of
-:func:`pass_probability` (which then also steps the same times, up to the zero-length
-steps it inserts at maneuver ends).
+**The instants.** By default (``nodes``, :func:`nodes_per_maneuver`) every maneuver has
+instants of its own: its ``n + 1`` step ends are the knots of :mod:`._nodes`, and its
+instants are placed among them by its own encounters and interpolated
+(:func:`._nodes.nodes_process` on the maneuver alone), with the trapezoid weights of
+the maneuver. A maneuver end is then an instant twice, as the left limit of one maneuver
+and the right limit of the next (the velocity jumps there), each with its side's half
+weight. The instants of a maneuver depend only on its prefix, so they are shared as
+its moments are; what is lost against :func:`pass_probability`'s placement is that a
+plan's instants cannot gather in the one maneuver where its encounter is (hence 121
+instants by default, against its 81; ``benchmarks/README.md``).
+
+With ``nodes=None`` the risk grid is the ``M·n + 1`` step ends; the time integral is the
+trapezoid rule on it (uneven where the trims' durations differ). With equal durations it
+is the grid of :func:`pass_probability` with ``placement="uniform"`` (which then also
+steps the same times, up to the zero-length steps it inserts at maneuver ends).
 
 **Shared prefixes** (:func:`tree_pass`). On this grid a maneuver's moments, and every
 term that the estimator takes from one instant alone (the crossing intensities, the
@@ -27,9 +38,10 @@ caps' exit bounds: :meth:`._estimators.Estimator.per_time`), depend only on the 
 up to it. So sequences with a common beginning share that work: the distinct prefixes
 of the sequences form a tree (:func:`prefix_tree`), each node one maneuver continued
 from its parent's end state, and each sequence then only gathers its nodes' terms and
-combines them along its path (a wall's side and its balance of untouched paths, the
+combines them along its path (a wall's side and its balance of touched paths, the
 time integrals, the caps: :meth:`._estimators.Estimator.per_path`). For all ``L^M``
-sequences that is ``L + L² + … + L^M`` maneuvers instead of ``M·L^M``.
+sequences that is ``L + L² + … + L^M`` maneuvers instead of ``M·L^M``. With placed
+instants, a prefix's terms are those of its maneuver's own instants.
 :func:`library_pass` scores each sequence alone (the scan over all its steps); the
 library takes it for sequences given under a trace, whose prefixes cannot be found on
 the host.
@@ -52,6 +64,7 @@ from ._extended import MAX_HEADING_ERROR, GridSchedule, moment_checks, scan_even
 from ._jit import jit
 from ._linalg import congruence, mv, unpack_sym
 from ._moments import RESULTS, result_code
+from ._nodes import nodes_process
 from ._plan import arc, compose, start_poses
 from ._risk import risk_on_grid
 from ._transition import transition
@@ -158,23 +171,51 @@ def sequence_moments(vehicle, tables, velocities, seq, mean0, cov0, linearizatio
 _BLOCK = 64  # sequences per block of the compiled loop, as in _risk._pass_rows
 
 
-@functools.partial(jit, static_argnames=("estimator", "log_failure", "linearization"))
+@functools.partial(jit, static_argnames=("estimator", "log_failure", "linearization",
+                                         "nodes"))
 def library_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, estimator,
-                 log_failure, linearization):
-    """P_pass (or ``log(1 − P_pass)``) of sequences (N, M), NaN where invalid."""
-    def one(s):
-        mean, cov, reference, nu_r, weights, result = sequence_moments(
-            vehicle, tables, velocities, s, mean0, cov0, linearization)
-        risk = risk_on_grid(mean, cov, reference, nu_r, weights, obstacles, estimator,
-                            log_failure, about_mean=linearization != "reference")
-        return jnp.where(result == RESULTS.successful, risk, jnp.nan)
+                 log_failure, linearization, nodes=None):
+    """P_pass (or ``log(1 − P_pass)``) of sequences (N, M), NaN where invalid, each
+    alone: on the grid of its step ends (``nodes=None``), or on ``nodes`` instants per
+    maneuver placed by its encounters, maneuver by maneuver as :func:`tree_pass` does."""
+    if nodes is None:
+        def one(s):
+            mean, cov, reference, nu_r, weights, result = sequence_moments(
+                vehicle, tables, velocities, s, mean0, cov0, linearization)
+            risk = risk_on_grid(mean, cov, reference, nu_r, weights, obstacles, estimator,
+                                log_failure, about_mean=linearization != "reference")
+            return jnp.where(result == RESULTS.successful, risk, jnp.nan)
 
-    return _rows(one, seq)
+        return _rows(one, seq)
+    groups = group_obstacles(obstacles)
+    dtype = mean0.dtype
+
+    def placed(s):
+        def maneuver(state, x):
+            l, prev_l = x
+            end, terms, start, finite, heading = _piece(
+                vehicle, tables, velocities, groups, l, prev_l, *state,
+                estimator=estimator, linearization=linearization, nodes=nodes)
+            return end, (terms, start, finite, heading)
+
+        state = (mean0, cov0, jnp.zeros_like(mean0), jnp.zeros((3,), dtype))
+        _, (path, start, finite, heading) = jax.lax.scan(
+            maneuver, state, (s, jnp.concatenate([s[:1], s[:-1]])))
+        return _combine(tables, path, jax.tree.map(lambda x: x[0], start),
+                        jnp.all(finite), jnp.all(heading), s, groups, estimator=estimator,
+                        log_failure=log_failure, linearization=linearization, nodes=nodes)
+
+    return _rows(placed, seq)
 
 
 def steps_per_maneuver(num_times, num_maneuvers) -> int:
     """``n = ⌈(num_times − 1)/M⌉``: at least ``num_times`` grid times in all."""
     return int(-(-(int(num_times) - 1) // int(num_maneuvers)))
+
+
+def nodes_per_maneuver(num_times, num_maneuvers) -> int:
+    """``⌈num_times/M⌉``, at least 3: at least ``num_times`` placed instants in all."""
+    return max(3, int(-(-int(num_times) // int(num_maneuvers))))
 
 
 # ---------------------------------------------------------------------------------------
@@ -272,67 +313,101 @@ def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
 PIECE_BLOCK = 32
 
 
-@functools.partial(jit, static_argnames=("estimator", "linearization"))
-def _pieces(vehicle, tables, velocities, trim, prev_trim, state, obstacles, *, estimator,
-            linearization):
-    """A block of prefixes, each its parent's ``state`` (mean, cov, δ, end pose; (B, ...))
-    continued by one maneuver of trim ``trim`` (B,) after trim ``prev_trim`` (the
-    trim itself at a plan's start: no jump). Returns the states at the ends, the
-    estimator's per-time terms on the maneuver's ``n + 1`` times (its start, after the
-    jump, then its steps), its start terms, and the validity flags (finite, heading)."""
+def _piece(vehicle, tables, velocities, groups, l, prev_l, m, c, dl, pose, *, estimator,
+           linearization, nodes):
+    """One prefix: its parent's state (mean, cov, δ, end pose) continued by one maneuver
+    of trim ``l`` after trim ``prev_l`` (``l`` itself at a plan's start: no jump).
+    Returns the state at the end, the estimator's per-time terms, its start terms, and
+    the validity flags (finite, heading).
+
+    The terms are taken on the maneuver's ``n + 1`` step ends (its start, after the
+    jump, then its steps; ``nodes=None``), or on ``nodes`` instants placed within the
+    maneuver by its own encounters (:func:`._nodes.nodes_process` on its step ends as
+    knots), then with their trapezoid weights: ``(terms, weights (nodes,))``."""
     est = ESTIMATORS[estimator]
-    groups = group_obstacles(obstacles)
     about_mean = linearization != "reference"
-    jitter = jnp.finfo(state[0].dtype).eps ** 1.5
+    jitter = jnp.finfo(m.dtype).eps ** 1.5
+    m = m.at[:3].add(velocities[prev_l] - velocities[l])  # the jump (44) into it
+    means, covs, reference, end = maneuver_piece(vehicle, tables, velocities, l, m, c, dl,
+                                                 pose, linearization)
+    means = jnp.concatenate([(m + dl)[None], means])
+    covs = jnp.concatenate([c[None], covs])
+    reference = jnp.concatenate([pose[None], reference])
+    nu_r = jnp.broadcast_to(velocities[l], reference.shape)
+    mp, pp = position_moments(means, covs, reference, nu_r, jitter, about_mean)
+    finite = (jnp.all(jnp.isfinite(means))
+              & jnp.all(jnp.isfinite(jnp.diagonal(covs, axis1=-2, axis2=-1))))
+    heading = jnp.all(jnp.abs(means[:, 5]) < MAX_HEADING_ERROR)
+    start = est.at_start(mp[:1], pp[:1], groups)
+    if nodes is None:
+        terms = est.per_time(mp, pp, groups)
+    else:
+        knots = tables.h[l] * jnp.arange(means.shape[0], dtype=m.dtype)
+        mn, pn, weights = nodes_process(knots, mp, pp, groups, nodes)
+        terms = (est.per_time(mn, pn, groups), weights)
+    return (*end, reference[-1]), terms, start, finite, heading
+
+
+@functools.partial(jit, static_argnames=("estimator", "linearization", "nodes"))
+def _pieces(vehicle, tables, velocities, trim, prev_trim, state, obstacles, *, estimator,
+            linearization, nodes=None):
+    """A block of prefixes (:func:`_piece`), ``trim``, ``prev_trim`` (B,), ``state``
+    (B, ...)."""
+    groups = group_obstacles(obstacles)
 
     def node(l, prev_l, m, c, dl, pose):
-        m = m.at[:3].add(velocities[prev_l] - velocities[l])  # the jump (44) into it
-        means, covs, reference, end = maneuver_piece(vehicle, tables, velocities, l, m, c,
-                                                     dl, pose, linearization)
-        means = jnp.concatenate([(m + dl)[None], means])
-        covs = jnp.concatenate([c[None], covs])
-        reference = jnp.concatenate([pose[None], reference])
-        nu_r = jnp.broadcast_to(velocities[l], reference.shape)
-        mp, pp = position_moments(means, covs, reference, nu_r, jitter, about_mean)
-        finite = (jnp.all(jnp.isfinite(means))
-                  & jnp.all(jnp.isfinite(jnp.diagonal(covs, axis1=-2, axis2=-1))))
-        heading = jnp.all(jnp.abs(means[:, 5]) < MAX_HEADING_ERROR)
-        return ((*end, reference[-1]), est.per_time(mp, pp, groups),
-                est.at_start(mp[:1], pp[:1], groups), finite, heading)
+        return _piece(vehicle, tables, velocities, groups, l, prev_l, m, c, dl, pose,
+                      estimator=estimator, linearization=linearization, nodes=nodes)
 
     return jax.vmap(node)(trim, prev_trim, *state)
 
 
-@functools.partial(jit, static_argnames=("estimator", "log_failure", "linearization"))
-def _paths(tables, terms, start, finite, heading, seq, index, obstacles, *, estimator,
-           log_failure, linearization):
-    """Each sequence's P_pass (or ``log(1 − P_pass)``) from its prefixes' per-time terms
-    (per level, (U_k, n + 1, ...); ``index`` (N, M) its prefix in each level), NaN where
-    invalid."""
+def _combine(tables, path, start, ok_finite, ok_heading, s, groups, *, estimator,
+             log_failure, linearization, nodes):
+    """One sequence ``s``'s P_pass (or ``log(1 − P_pass)``), NaN where invalid, from the
+    per-time terms of its maneuvers: on the step ends (``nodes=None``; (M, n + 1, ...),
+    a maneuver's start left out after the first, being its predecessor's end as its left
+    limit), or on each maneuver's placed instants ((terms, weights), (M, nodes, ...):
+    every maneuver's own, both limits kept at a maneuver end, each with its side's
+    trapezoid weight)."""
     est = ESTIMATORS[estimator]
-    groups = group_obstacles(obstacles)
     dtype = tables.h.dtype
-    n = tables.arcs.shape[1]
-
-    def one(s, where):
-        # The first maneuver's times from its start; the others' from their first step
-        # (their start is the previous maneuver's end, as its left limit).
-        parts = [jax.tree.map(lambda x: x[where[k]][(0 if k == 0 else 1):], lv)
-                 for k, lv in enumerate(terms)]
-        path = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+    if nodes is None:
+        n = tables.arcs.shape[1]
+        terms = jax.tree.map(lambda x: jnp.concatenate([x[0], x[1:, 1:].reshape(
+            (-1,) + x.shape[2:])]), path)
         steps = jnp.repeat(tables.h[s], n)
         weights = 0.5 * (jnp.concatenate([jnp.zeros((1,), dtype), steps])
                          + jnp.concatenate([steps, jnp.zeros((1,), dtype)]))
+    else:
+        terms, weights = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), path)
+    checks = [(jnp.all(tables.ok[s]), RESULTS.too_few_squarings),
+              (jnp.all(tables.usable[s]), RESULTS.trim_infeasible),
+              (ok_finite, RESULTS.nonfinite)]
+    if linearization != "reference":
+        checks.append((ok_heading, RESULTS.heading_out_of_range))
+    risk = est.per_path(terms, start, weights, groups, log_failure)
+    return jnp.where(result_code(*checks) == RESULTS.successful, risk, jnp.nan)
+
+
+@functools.partial(jit, static_argnames=("estimator", "log_failure", "linearization",
+                                         "nodes"))
+def _paths(tables, terms, start, finite, heading, seq, index, obstacles, *, estimator,
+           log_failure, linearization, nodes=None):
+    """Each sequence's P_pass (or ``log(1 − P_pass)``) from its prefixes' per-time terms
+    (per level, (U_k, ...); ``index`` (N, M) its prefix in each level), NaN where
+    invalid (:func:`_combine`)."""
+    groups = group_obstacles(obstacles)
+
+    def one(s, where):
+        path = jax.tree.map(lambda *xs: jnp.stack(xs),
+                            *[jax.tree.map(lambda x: x[where[k]], lv)
+                              for k, lv in enumerate(terms)])
         ok_finite = jnp.all(jnp.stack([f[where[k]] for k, f in enumerate(finite)]))
         ok_heading = jnp.all(jnp.stack([h[where[k]] for k, h in enumerate(heading)]))
-        checks = [(jnp.all(tables.ok[s]), RESULTS.too_few_squarings),
-                  (jnp.all(tables.usable[s]), RESULTS.trim_infeasible),
-                  (ok_finite, RESULTS.nonfinite)]
-        if linearization != "reference":
-            checks.append((ok_heading, RESULTS.heading_out_of_range))
-        risk = est.per_path(path, jax.tree.map(lambda x: x[where[0]], start), weights,
-                            groups, log_failure)
-        return jnp.where(result_code(*checks) == RESULTS.successful, risk, jnp.nan)
+        return _combine(tables, path, jax.tree.map(lambda x: x[where[0]], start),
+                        ok_finite, ok_heading, s, groups, estimator=estimator,
+                        log_failure=log_failure, linearization=linearization, nodes=nodes)
 
     return _rows(one, seq, index)
 
@@ -356,7 +431,7 @@ def score_sequences(vehicle, tables, velocities, seq, mean0, cov0, obstacles, **
 
 
 def tree_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, estimator,
-              log_failure, linearization, tree=None):
+              log_failure, linearization, nodes=None, tree=None):
     """P_pass (or ``log(1 − P_pass)``) of concrete sequences ``seq`` (N, M), NaN where
     invalid, with the work per time done once per distinct prefix: the moments, the
     position process and the estimator's per-time terms
@@ -371,7 +446,7 @@ def tree_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, estim
     seq = np.asarray(seq)
     size = seq.shape[0]
     tree = prefix_tree(seq, velocities.shape[0]) if tree is None else tree
-    kw = dict(estimator=estimator, linearization=linearization)
+    kw = dict(estimator=estimator, linearization=linearization, nodes=nodes)
     dtype = mean0.dtype
     # The parents' states are gathered on the host (one program then serves every
     # level: its inputs are one block's, whatever the level's size).
