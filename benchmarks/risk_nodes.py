@@ -32,11 +32,11 @@ from _fidelity_scenarios import PLANS, make_vehicle, scenarios, to_library  # no
 
 CONFIGS = {  # name: pass_probability options
     "u301": dict(placement="uniform", num_times=301),
-    "a81/101 (default)": dict(),
+    "a121/101 (default)": dict(),
+    "a81/101": dict(num_times=81),
     "a61/101": dict(num_times=61),
     "a41/101": dict(num_times=41),
-    "a81/61": dict(num_steps=61),
-    "a121/101": dict(num_times=121),
+    "a81/61": dict(num_times=81, num_steps=61),
 }
 
 

@@ -248,7 +248,7 @@ def test_nodes_gather_where_the_mean_path_meets_the_obstacle(tank, paper):
 @pytest.mark.parametrize("linearization", ["mean",
                                            pytest.param("reference", marks=pytest.mark.slow)])
 def test_adaptive_nodes_match_a_fine_even_grid(tank, paper, linearization):
-    """On the Table I wall, a square beside it and the swept tip: 81 placed nodes
+    """On the Table I wall, a square beside it and the swept tip: the default placed nodes
     against 1201 even times (the moments stepped at each), to 2·10⁻³ in P_pass and in
     log(1 − P_pass)'s scale."""
     for obs in ([lib(WALL)], [lib(WALL), lib(SQUARE)], [lib(TIP)]):

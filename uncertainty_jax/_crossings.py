@@ -287,7 +287,7 @@ def segment_first_crossings(rates, s_plus, s_minus, weights):
     which is exact at each node; on coarse nodes the difference, the quadrature error
     of crossings far from the wall, reads as touched paths. It was 0.12 in ν (P_pass
     0.058 optimistic) for a mean path that runs along the wall's line 2.5 m past its end
-    before it meets the wall, on 81 placed instants.
+    before it meets the wall, on 81 placed instants (0.018 on 1201 even times).
     """
     dtype = rates.dtype
     h = jnp.exp(rates + jnp.log(weights)[:, None]).T

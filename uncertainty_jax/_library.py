@@ -176,7 +176,7 @@ class ManeuverLibrary:
           maneuver's step ends as knots), both limits kept at a maneuver end, each with
           the trapezoid weight of its side. A plan's instants cannot move between its
           maneuvers, as :func:`pass_probability`'s do, so that sequences with a common
-          beginning can share them; hence more of them than its 81;
+          beginning can share them;
         - ``placement="uniform"``: the ``M·n + 1`` step ends, evenly spaced where the
           trims' durations are equal (then the grid of :func:`pass_probability` with
           ``placement="uniform"``), and the trapezoid rule on them;

@@ -24,8 +24,8 @@ the maneuver. A maneuver end is then an instant twice, as the left limit of one 
 and the right limit of the next (the velocity jumps there), each with its side's half
 weight. The instants of a maneuver depend only on its prefix, so they are shared as
 its moments are; what is lost against :func:`pass_probability`'s placement is that a
-plan's instants cannot gather in the one maneuver where its encounter is (hence 121
-instants by default, against its 81; ``benchmarks/README.md``).
+plan's instants cannot gather in the one maneuver where its encounter is
+(``benchmarks/README.md``, "planner.py").
 
 With ``nodes=None`` the risk grid is the ``M·n + 1`` step ends; the time integral is the
 trapezoid rule on it (uneven where the trims' durations differ). With equal durations it

@@ -56,7 +56,7 @@ EXPONENT = 1.0 / 3.0
 #: The placements that :func:`pass_probability` accepts.
 PLACEMENTS = ("adaptive", "uniform")
 #: Default numbers of nodes per placement, and of knots (adaptive).
-DEFAULT_NODES = {"adaptive": 81, "uniform": 301}
+DEFAULT_NODES = {"adaptive": 121, "uniform": 301}
 DEFAULT_STEPS = 101
 
 

@@ -388,7 +388,7 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
     - ``obstacles``: a list of :class:`Obstacle` (:class:`Segment`, :class:`Polygon`,
       :class:`Circle`; global frame).
     - ``estimator``: one of ``"rice"``, ``"poisson"``, ``"marginal"``, ``"union"``.
-    - ``num_times``: number of instants (>= 3) for the time integral; by default 81
+    - ``num_times``: number of instants (>= 3) for the time integral; by default 121
       (adaptive) or 301 (uniform).
     - ``placement``: ``"adaptive"`` or ``"uniform"``, as above. The union bound sums over
       the instants, so its value depends on where they are.
