@@ -202,15 +202,18 @@ def test_knot_interpolation_follows_the_fine_grid_and_stays_positive(tank, paper
 
     vel, dur = jnp.asarray(paper.velocities), jnp.asarray(paper.durations)
     zero, zeros = jnp.zeros(6), jnp.zeros((6, 6))
-    (knots, m_k, p_k), ok = jax.jit(_risk._knot_process, static_argnums=(5, 6, 7))(
+    (knots, m_k, p_k, a_k), ok = jax.jit(_risk._knot_process, static_argnums=(5, 6, 7))(
         tank, vel, dur, zero, zeros, (10, 6), 101, "mean")
     (m_f, p_f, _), ok_f = jax.jit(_risk._grid_process, static_argnums=(5, 6, 7))(
         tank, vel, dur, zero, zeros, (10, 4), 1201, "mean")
     assert int(ok) == int(ok_f) == 0
     times = jnp.linspace(0.0, float(jnp.sum(dur)), 1201)
-    m_i, p_i = jax.jit(_nodes.interpolate)(knots, m_k, p_k, times)
+    m_i, p_i = jax.jit(_nodes.interpolate)(knots, m_k, p_k, a_k, times)
     # Within a millimetre (the spread is 5-10 cm): mostly the coarser steps' own error.
     assert float(jnp.max(jnp.abs(m_i[:, :2] - m_f[:, :2]))) < 1e-3
+    # The velocity's mean within 0.5 mm/s, through the controller's transients after the
+    # maneuver ends (Hermite, with the drift's slope).
+    assert float(jnp.max(jnp.abs(m_i[:, 2:] - m_f[:, 2:]))) < 5e-4
     sd_i = np.sqrt(np.diagonal(np.asarray(p_i), axis1=1, axis2=2))
     sd_f = np.sqrt(np.diagonal(np.asarray(p_f), axis1=1, axis2=2))
     late = np.asarray(times) > 2.0  # past the start, where the spread grows from zero
@@ -228,12 +231,13 @@ def test_nodes_gather_where_the_mean_path_meets_the_obstacle(tank, paper):
     from uncertainty_jax._obstacles import cast_obstacles
 
     vel, dur = jnp.asarray(paper.velocities), jnp.asarray(paper.durations)
-    (knots, m_k, p_k), _ = jax.jit(_risk._knot_process, static_argnums=(5, 6, 7))(
+    (knots, m_k, p_k, a_k), _ = jax.jit(_risk._knot_process, static_argnums=(5, 6, 7))(
         tank, vel, dur, jnp.zeros(6), jnp.zeros((6, 6)), (10, 6), 101, "mean")
     total = float(jnp.sum(dur))
     for ob, window in ((WALL, (15.0, 20.0)), (TIP, (4.0, 14.0))):
         groups = group_obstacles(cast_obstacles([lib(ob)], jnp.float64))
-        t = np.asarray(jax.jit(_nodes.place, static_argnums=4)(knots, m_k, p_k, groups, 81))
+        t = np.asarray(jax.jit(_nodes.place, static_argnums=5)(knots, m_k, p_k, a_k, groups,
+                                                               81))
         assert t[0] == 0.0 and t[-1] == total and np.all(np.diff(t) > 0)
         inside = np.mean((t > window[0]) & (t < window[1]))
         assert inside > 2 * (window[1] - window[0]) / total, (ob, inside)

@@ -88,6 +88,19 @@ def position_moments(mean, cov, reference, nu_r, jitter, about_mean=False):
     return m, p
 
 
+def velocity_slope(mean, rate, reference, nu_r):
+    """The rate of change of the velocity's mean ``d/dt E[ṗ]`` (K, 2), to first order,
+    from the mean error ``mean`` (K, 6) and its rate ``rate`` (K, 6):
+    ``ṗ = J(ψ_r) v(ν_r, e)``, so ``p̈ = J(ψ_r)(r_r E v + (∂v/∂e) ė)``, with ``E`` the
+    generator of planar rotations (the velocities' Hermite slopes in :mod:`._nodes`)."""
+    vel = jax.vmap(local_velocity)(nu_r, mean)
+    jac = jax.vmap(jax.jacfwd(local_velocity, argnums=1))(nu_r, mean)
+    turn = nu_r[:, 2:3] * jnp.stack([-vel[:, 1], vel[:, 0]], -1)
+    c, s = jnp.cos(reference[:, 2]), jnp.sin(reference[:, 2])
+    rot = jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
+    return mv(rot, turn + mv(jac, rate))
+
+
 def log_crossing_rate(m, p, a, u, n, length, kappa):
     """log of the Rice intensity of crossings of one edge, per time: (K,).
 

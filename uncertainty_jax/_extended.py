@@ -398,9 +398,13 @@ def knot_moments(vehicle, velocities, durations, num_steps, mean0, cov0, squarin
     after the transition jump), for interpolation (:mod:`._nodes`).
 
     **Returns:** ``(times (E,), mean (E, 6), cov (E, 6, 6), reference (E, 3), idx (E,),
-    result ())``, E = ``num_steps + M − 1`` (the plan's end once), non-decreasing
-    times, ``idx`` the maneuver each knot's state is in."""
-    sched, _, checks, late, mean0, cov0, means, covs, deltas = _run(
+    limits, result ())``, E = ``num_steps + M − 1`` (the plan's end once),
+    non-decreasing times, ``idx`` the maneuver each knot's state is in; ``limits`` the
+    mean's rate to first order, the drift ``F(ē)``, from the left and from the right of
+    each knot (they differ at maneuver ends, where the state jumps and the dynamics
+    change): ``((mean, idx, rate) left, rate right)``, for the velocity's slopes in
+    :mod:`._nodes`."""
+    sched, (_, _, _, trims), checks, late, mean0, cov0, means, covs, deltas = _run(
         vehicle, velocities, durations, num_steps, mean0, cov0, squarings, statistical)
     # Every event but the last, which is the plan's end a second time (the last
     # maneuver's end, after the grid's last time).
@@ -410,8 +414,18 @@ def knot_moments(vehicle, velocities, durations, num_steps, mean0, cov0, squarin
     idx = jnp.concatenate([jnp.zeros((1,), sched.idx.dtype),
                            (sched.idx + sched.jump.astype(sched.idx.dtype))[:-1]])
     reference = reference_at(velocities, durations, idx, times)
-    return times, mean, cov, reference, idx, result_code(*checks, *late,
-                                                         *moment_checks(mean, cov))
+    # The left limits: before the jump, in the maneuver before, at the maneuver ends.
+    is_end = jnp.concatenate([jnp.zeros((1,), bool), sched.jump[:-1]])
+    idx_left = jnp.concatenate([jnp.zeros((1,), sched.idx.dtype), sched.idx[:-1]])
+    mean_left = mean + jnp.where(is_end[:, None], sched.jumps[idx_left], 0.0)
+
+    def drift(j, e):
+        return local_drift(vehicle, trims.at(j), velocities[j], e)
+
+    rate = jax.vmap(drift)(idx, mean)
+    rate_left = jax.vmap(drift)(idx_left, mean_left)
+    return times, mean, cov, reference, idx, ((mean_left, idx_left, rate_left), rate), \
+        result_code(*checks, *late, *moment_checks(mean, cov))
 
 
 def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, squarings,

@@ -57,14 +57,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from ._crossings import position_moments
+from ._crossings import position_moments, velocity_slope
 from ._dynamics import error_dynamics, hurwitz
 from ._estimators import ESTIMATORS, group_obstacles
 from ._extended import MAX_HEADING_ERROR, GridSchedule, moment_checks, scan_events
 from ._jit import jit
 from ._linalg import congruence, mv, unpack_sym
 from ._moments import RESULTS, result_code
-from ._nodes import nodes_process
+from ._nodes import nodes_process, secant_slopes
+from ._nonlinear import local_drift
 from ._plan import arc, compose, start_poses
 from ._risk import risk_on_grid
 from ._transition import transition
@@ -343,7 +344,14 @@ def _piece(vehicle, tables, velocities, groups, l, prev_l, m, c, dl, pose, *, es
         terms = est.per_time(mp, pp, groups)
     else:
         knots = tables.h[l] * jnp.arange(means.shape[0], dtype=m.dtype)
-        mn, pn, weights = nodes_process(knots, mp, pp, groups, nodes)
+        if about_mean:  # one maneuver: the same from either side at every knot
+            rate = jax.vmap(lambda e: local_drift(vehicle, tables.trims.at(l), velocities[l],
+                                                  e))(means)
+            accel = velocity_slope(means, rate, reference, nu_r)
+            accel = jnp.stack([accel, accel], 1)
+        else:
+            accel = secant_slopes(knots, mp[:, 2:])
+        mn, pn, weights = nodes_process(knots, mp, pp, accel, groups, nodes)
         terms = (est.per_time(mn, pn, groups), weights)
     return (*end, reference[-1]), terms, start, finite, heading
 

@@ -37,11 +37,15 @@ the nodes' motion, so that it is the exact derivative of the value computed (fin
 differences agree).
 
 Interpolation between knots (:func:`interpolate`): cubic Hermite for the position mean
-(its derivative is the velocity mean) and the position variances (their derivatives
-are ``2 cov(p, ṗ)``), linear for the velocity's mean and variances and for the
+(its derivative is the velocity mean), the position variances (their derivatives are
+``2 cov(p, ṗ)``) and the velocity mean (its derivative from the drift at the knot,
+:func:`._crossings.velocity_slope`), linear for the velocity's variances and for the
 correlation matrix; the covariance is rebuilt as ``D C D``, positive semi-definite by
 construction (interpolating the covariance entrywise is not, near the start where it
-grows from zero).
+grows from zero). The velocity mean was linear at first: after a maneuver end, where
+the controller's transient turns the velocity within a second, it was 5 mm/s off
+between knots 0.24 s apart, and P_pass 0.0065 off (a 6-maneuver plan of 4 s maneuvers,
+the mean path through a wall); the Hermite step takes it to the fine grid's.
 """
 
 from __future__ import annotations
@@ -77,34 +81,51 @@ def _interval(knots, t):
     return i, jnp.clip(s, 0.0, 1.0), h
 
 
-def interpolate(knots, m, p, t):
+def interpolate(knots, m, p, accel, t):
     """The position process ``(m (K, 4), p (K, 4, 4))`` at times ``t`` (K,) from its
-    values at the knots (E,), (E, 4), (E, 4, 4); see the module docstring."""
-    return _blend(m, p, *_interval(knots, t))
+    values at the knots (E,), (E, 4), (E, 4, 4), and the velocity mean's rate of change
+    there from the left and from the right ``accel`` (E, 2, 2); see the module
+    docstring."""
+    return _blend(m, p, accel, *_interval(knots, t))
 
 
-def _blend(m, p, i, s, h):
+def _blend(m, p, accel, i, s, h):
     """:func:`interpolate` in knot interval ``i`` at fraction ``s`` of its length ``h``:
     one cubic Hermite over the stacked Hermite quantities and one linear blend over the
     rest, each a single gather and a weighted sum (a small program)."""
     var = jnp.diagonal(p, axis1=-2, axis2=-1)
     sd = jnp.sqrt(var)  # > 0: the position process carries a jitter
     corr = (p / (sd[:, :, None] * sd[:, None, :])).reshape(-1, 16)
-    cubic = jnp.concatenate([m[:, :2], var[:, :2]], -1)
+    cubic = jnp.concatenate([m[:, :2], var[:, :2], m[:, 2:]], -1)
     slope = jnp.concatenate([m[:, 2:], 2.0 * p[:, :2, 2:].diagonal(axis1=-2, axis2=-1)], -1)
-    linear = jnp.concatenate([m[:, 2:], var[:, 2:], corr], -1)
+    linear = jnp.concatenate([var[:, 2:], corr], -1)
     s2, s3 = s * s, s * s * s
     c = jnp.stack([2 * s3 - 3 * s2 + 1, (s3 - 2 * s2 + s) * h, -2 * s3 + 3 * s2,
                    (s3 - s2) * h], -1)[:, :, None]
-    end = jnp.stack([cubic, slope], 1)  # (E, 2, 4)
-    pair = jnp.concatenate([end[i], end[i + 1]], 1)  # (K, 4, 4): y_i, y'_i, y_j, y'_j
+    # The interval's slopes: from the right at its start, from the left at its end.
+    start = jnp.concatenate([slope, accel[:, 1]], -1)
+    stop = jnp.concatenate([slope, accel[:, 0]], -1)
+    pair = jnp.stack([cubic[i], start[i], cubic[i + 1], stop[i + 1]], 1)  # (K, 4, 6)
     herm = jnp.sum(c * pair, 1)
     w = s[:, None]
     lin = linear[i] * (1 - w) + linear[i + 1] * w
-    mean = jnp.concatenate([herm[:, :2], lin[:, :2]], -1)
-    var_t = jnp.concatenate([herm[:, 2:], lin[:, 2:4]], -1)
+    mean = jnp.concatenate([herm[:, :2], herm[:, 4:]], -1)
+    var_t = jnp.concatenate([herm[:, 2:4], lin[:, :2]], -1)
     sd_t = jnp.sqrt(jnp.maximum(var_t, jnp.min(var, axis=0)))
-    return mean, lin[:, 4:].reshape(-1, 4, 4) * sd_t[:, :, None] * sd_t[:, None, :]
+    return mean, lin[:, 2:].reshape(-1, 4, 4) * sd_t[:, :, None] * sd_t[:, None, :]
+
+
+def secant_slopes(t, y):
+    """Slopes from the left and from the right at the knots ``t`` (E,) of values
+    ``y`` (E, D), (E, 2, D): the secants of the intervals before and after (the next
+    nonzero one past a zero-length interval; the one secant at either end). With these
+    the Hermite step between two knots is the linear interpolant."""
+    h = t[1:] - t[:-1]
+    live = h > 0
+    sec = jnp.where(live[:, None], (y[1:] - y[:-1]) / jnp.where(live, h, 1.0)[:, None], 0.0)
+    before = jnp.concatenate([sec[:1], sec])
+    after = jnp.concatenate([sec, sec[-1:]])
+    return jnp.stack([before, after], 1)
 
 
 def trapezoid(t):
@@ -133,7 +154,7 @@ def _log_rates(m, p, a, u, n, length, extend):
     return -0.5 * (s**2 / vs + past**2 / vtau) + 0.5 * (jnp.log(vt) - jnp.log(vs))
 
 
-def place(knots, m, p, groups, num_nodes):
+def place(knots, m, p, accel, groups, num_nodes):
     """``num_nodes`` node times in ``[0, T]`` (increasing, both ends included), the
     quantiles of the density (N1) mixed with an even share ``FLOOR``."""
     walls, regions = groups
@@ -143,7 +164,7 @@ def place(knots, m, p, groups, num_nodes):
     e = knots.shape[0]
     i = jnp.arange(e - 1)
     h = knots[1:] - knots[:-1]
-    mh, ph = _blend(m, p, i, jnp.full((e - 1,), 0.5, dtype), h)
+    mh, ph = _blend(m, p, accel, i, jnp.full((e - 1,), 0.5, dtype), h)
 
     def weave(x, mid):
         return jnp.concatenate([jnp.stack([x[:-1], mid], 1).reshape((-1,) + x.shape[1:]),
@@ -172,10 +193,10 @@ def place(knots, m, p, groups, num_nodes):
     return t.at[0].set(0.0).at[-1].set(total)
 
 
-def nodes_process(knots, m, p, groups, num_nodes):
+def nodes_process(knots, m, p, accel, groups, num_nodes):
     """The position process on ``num_nodes`` nodes placed by :func:`place`, with their
     trapezoid weights: ``(m (K, 4), p (K, 4, 4), weights (K,))``."""
-    t = place(knots, m, p, groups, num_nodes)
-    mn, pn = interpolate(knots, m, p, t)
+    t = place(knots, m, p, accel, groups, num_nodes)
+    mn, pn = interpolate(knots, m, p, accel, t)
     return mn, pn, trapezoid(t)
 

@@ -19,12 +19,13 @@ import numpy as np
 
 from . import _checks
 from ._batching import flat_inputs, grid_squarings, in_chunks, vmap_rows
-from ._crossings import position_moments
+from ._crossings import position_moments, velocity_slope
 from ._estimators import ESTIMATORS, check_estimator, group_obstacles
 from ._extended import check_linearization, grid_moments, knot_moments
 from ._forward import live_leaves, value_and_gradient, value_and_jacobian
 from ._moments import RESULTS
-from ._nodes import DEFAULT_NODES, DEFAULT_STEPS, check_placement, nodes_process
+from ._nodes import (DEFAULT_NODES, DEFAULT_STEPS, check_placement, nodes_process,
+                     secant_slopes)
 from ._obstacles import cast_obstacles, check_obstacles
 from ._plan import Plan
 from ._propagate import propagate_one
@@ -83,10 +84,14 @@ def _knot_process(vehicle, velocities, durations, mean0, cov0, squarings, num_st
                   linearization):
     """One plan's position process at the knots of :mod:`._nodes` (the even grid of
     ``num_steps`` times merged with the maneuver ends): ``((times (E,), m (E, 4),
-    p (E, 4, 4)), result ())``."""
+    p (E, 4, 4), slope (E, 2, 2)), result ())``, ``slope`` the velocity mean's rate of
+    change from the left and from the right of each knot
+    (:func:`._crossings.velocity_slope` of the drift, about the mean; about the
+    reference the knot intervals' secants, so that the velocity is interpolated
+    linearly there)."""
     about_mean = linearization != "reference"
     if about_mean:
-        times, mean, cov, reference, idx, result = knot_moments(
+        times, mean, cov, reference, idx, limits, result = knot_moments(
             vehicle, velocities, durations, num_steps, mean0, cov0, squarings[1],
             linearization == "sigma")
     else:
@@ -101,7 +106,14 @@ def _knot_process(vehicle, velocities, durations, mean0, cov0, squarings, num_st
                                         method="compare_all"), 0, durations.shape[0] - 1)
     jitter = jnp.finfo(mean.dtype).eps ** 1.5
     m, p = position_moments(mean, cov, reference, velocities[idx], jitter, about_mean)
-    return (times, m, p), result
+    if about_mean:
+        (mean_left, idx_left, rate_left), rate = limits
+        slope = jnp.stack([velocity_slope(mean_left, rate_left, reference,
+                                          velocities[idx_left]),
+                           velocity_slope(mean, rate, reference, velocities[idx])], 1)
+    else:
+        slope = secant_slopes(times, m[:, 2:])
+    return (times, m, p, slope), result
 
 
 def _process(placement):
