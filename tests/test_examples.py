@@ -109,7 +109,8 @@ def test_risk_nodes_benchmark_quick(tmp_path):
     data = _run_quick(tmp_path, "risk_nodes")
     assert len(data["accuracy"]) == 3 and data["batch"] == 64
     # The placed instants are as close to the fine grid as the even 301 were.
-    assert data["largest_error"]["a81/101 (default)"] < 2e-3
+    assert data["largest_error"]["a121/101 (default)"] < 2e-3
+    assert data["library_plans"]["error"]["a121/101 (default)"]["max"] < 1e-2
     assert all(c["us_per_plan"] > 0 for c in data["cost"].values())
 
 
