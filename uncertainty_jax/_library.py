@@ -30,7 +30,7 @@ from ._library_risk import (library_pass, nodes_per_maneuver, score_sequences, s
                             steps_per_maneuver)
 from ._linalg import congruence, mv
 from ._moments import RESULTS, Moments, result_code
-from ._nodes import DEFAULT_STEPS, check_placement
+from ._nodes import check_instants
 from ._obstacles import cast_obstacles
 from ._plan import Plan, arc, compose
 from ._propagate import propagate
@@ -192,17 +192,9 @@ class ManeuverLibrary:
         or a trim cannot be held. Differentiable with respect to the obstacles.
         """
         seq = self._check(sequences)
-        check_placement(placement)
-        if num_steps is not None and placement == "uniform":
-            raise ValueError("num_steps applies to placement='adaptive' only; the uniform "
-                             "grid steps the moments at its num_times instants")
-        num_times = LIBRARY_NODES[placement] if num_times is None else num_times
-        num_steps = DEFAULT_STEPS if num_steps is None else num_steps
+        num_times, num_steps = check_instants(placement, num_times, num_steps, LIBRARY_NODES)
         obstacles = check_risk_arguments(obstacles, estimator, linearization, num_times,
                                          chunk_size)
-        if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) \
-                or num_steps < 3:
-            raise ValueError(f"num_steps must be an int >= 3, got {num_steps!r}")
         dtype = dtype_of(self.vehicle, self.velocities, self.durations)
         velocities = self.velocities.astype(dtype)
         mean0 = jnp.zeros((6,), dtype) if initial_mean is None else initial_mean

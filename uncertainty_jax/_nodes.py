@@ -51,6 +51,7 @@ the mean path through a wall); the Hermite step takes it to the fine grid's.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 
 #: Share of the nodes spread evenly over the plan.
@@ -69,6 +70,23 @@ def check_placement(placement) -> str:
     if not isinstance(placement, str) or placement not in PLACEMENTS:
         raise ValueError(f"placement must be one of {PLACEMENTS}, got {placement!r}")
     return placement
+
+
+def check_instants(placement, num_times, num_steps, defaults=DEFAULT_NODES):
+    """The checks of the ``placement``, ``num_steps`` options (``ValueError`` naming the
+    argument), and ``(num_times, num_steps)`` with their defaults filled in (the number
+    of instants per placement from ``defaults``; ``num_times`` itself is checked with
+    the other risk options)."""
+    check_placement(placement)
+    if num_steps is not None and placement == "uniform":
+        raise ValueError("num_steps applies to placement='adaptive' only; the uniform "
+                         "grid steps the moments at its num_times instants")
+    num_times = defaults[placement] if num_times is None else num_times
+    num_steps = DEFAULT_STEPS if num_steps is None else num_steps
+    if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) \
+            or num_steps < 3:
+        raise ValueError(f"num_steps must be an int >= 3, got {num_steps!r}")
+    return num_times, num_steps
 
 
 def _interval(knots, t):

@@ -24,8 +24,7 @@ from ._estimators import ESTIMATORS, check_estimator, group_obstacles
 from ._extended import check_linearization, grid_moments, knot_moments
 from ._forward import live_leaves, value_and_gradient, value_and_jacobian
 from ._moments import RESULTS
-from ._nodes import (DEFAULT_NODES, DEFAULT_STEPS, check_placement, nodes_process,
-                     secant_slopes)
+from ._nodes import check_instants, nodes_process, secant_slopes
 from ._obstacles import cast_obstacles, check_obstacles
 from ._plan import Plan
 from ._propagate import propagate_one
@@ -425,17 +424,9 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
     check_vehicle(vehicle, "pass_probability")
     if not isinstance(plan, Plan):
         raise TypeError(f"plan must be a uncertainty_jax.Plan, got {type(plan).__name__}")
-    check_placement(placement)
-    if num_steps is not None and placement == "uniform":
-        raise ValueError("num_steps applies to placement='adaptive' only; the uniform "
-                         "grid steps the moments at its num_times instants")
-    num_times = DEFAULT_NODES[placement] if num_times is None else num_times
-    num_steps = DEFAULT_STEPS if num_steps is None else num_steps
+    num_times, num_steps = check_instants(placement, num_times, num_steps)
     obstacles = check_risk_arguments(obstacles, estimator, linearization, num_times,
                                      chunk_size)
-    if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) \
-            or num_steps < 3:
-        raise ValueError(f"num_steps must be an int >= 3, got {num_steps!r}")
     dtype = dtype_of(vehicle, plan.velocities, plan.durations,
                      *[leaf for ob in obstacles for leaf in jax.tree.leaves(ob)])
     mean0 = jnp.zeros((6,), dtype) if initial_mean is None else initial_mean
