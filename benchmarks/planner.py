@@ -207,10 +207,9 @@ def each_alone(library, seqs, obstacles):
     default instants (the scan over a sequence's maneuvers, ``_library_risk.library_pass``)."""
     import jax.numpy as jnp
 
-    from uncertainty_jax._library import LIBRARY_NODES
     from uncertainty_jax._library_risk import (library_pass, nodes_per_maneuver,
                                                steps_per_maneuver)
-    from uncertainty_jax._nodes import DEFAULT_STEPS
+    from uncertainty_jax._nodes import DEFAULT_NODES, DEFAULT_STEPS
     from uncertainty_jax._obstacles import cast_obstacles
 
     num = seqs.shape[-1]
@@ -219,7 +218,7 @@ def each_alone(library, seqs, obstacles):
                         jnp.asarray(seqs), jnp.zeros(6), jnp.zeros((6, 6)),
                         cast_obstacles(obstacles, jnp.float64), estimator="rice",
                         log_failure=False, linearization="mean",
-                        nodes=nodes_per_maneuver(LIBRARY_NODES["adaptive"], num))
+                        nodes=nodes_per_maneuver(DEFAULT_NODES["adaptive"], num))
 
 
 def chunked(uj, vehicle, obstacles, n, out_path):

@@ -192,7 +192,7 @@ class ManeuverLibrary:
         or a trim cannot be held. Differentiable with respect to the obstacles.
         """
         seq = self._check(sequences)
-        num_times, num_steps = check_instants(placement, num_times, num_steps, LIBRARY_NODES)
+        num_times, num_steps = check_instants(placement, num_times, num_steps)
         obstacles = check_risk_arguments(obstacles, estimator, linearization, num_times,
                                          chunk_size)
         dtype = dtype_of(self.vehicle, self.velocities, self.durations)
@@ -234,10 +234,6 @@ class ManeuverLibrary:
             return score(host).reshape(batch)
         out = in_chunks(size, chunk_size, progress, lambda take: score(host[take]), dtype)
         return jnp.asarray(out.reshape(batch))
-
-
-#: The library's default numbers of instants per sequence, per placement.
-LIBRARY_NODES = {"adaptive": 121, "uniform": 301}
 
 
 @functools.partial(jit, static_argnames="squarings")

@@ -135,9 +135,10 @@ def _blend(m, p, accel, i, s, h):
 
 def secant_slopes(t, y):
     """Slopes from the left and from the right at the knots ``t`` (E,) of values
-    ``y`` (E, D), (E, 2, D): the secants of the intervals before and after (the next
-    nonzero one past a zero-length interval; the one secant at either end). With these
-    the Hermite step between two knots is the linear interpolant."""
+    ``y`` (E, D), (E, 2, D): the secants of the intervals before and after (the one
+    secant at either end; a zero-length interval's slopes are 0, and never used, since
+    no time falls inside it). With these the Hermite step between two knots is the
+    linear interpolant."""
     h = t[1:] - t[:-1]
     live = h > 0
     sec = jnp.where(live[:, None], (y[1:] - y[:-1]) / jnp.where(live, h, 1.0)[:, None], 0.0)
