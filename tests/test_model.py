@@ -331,7 +331,7 @@ def test_every_public_function_takes_a_model():
         lib3 = uj.ManeuverLibrary(model, jnp.array([[1.5, 0, 0], [1.5, 0, 0.15],
                                                     [3.5, 0, 0]]), jnp.array([10.0] * 3))
     seq3 = lib3.enumerate(2)
-    lib3.pass_probability(seq3[:1], wall)  # the step tables
+    lib3.pass_probability(seq3[:1], wall, placement="uniform")  # its step tables
     args = (model, lib3._tables[steps_per_maneuver(301, 2)], lib3.velocities)
     rest = (jnp.zeros(6), jnp.zeros((6, 6)), cast_obstacles(wall, jnp.float64))
     kw = dict(estimator="rice", log_failure=False, linearization="mean")

@@ -363,6 +363,27 @@ def test_gradients_are_finite_and_well_signed(tank, paper, x, regime):
         assert p > 1 - 1e-12 and g >= 0
 
 
+def test_derivative_far_from_every_edge_is_finite(tank):
+    """A plan whose corridor passes ~50σ from the wall (log P_fail ≈ −1400, found by the
+    tuning test's reference optimiser): the instants' density is e^{-470} or less
+    there, and the derivative of its normalisation (mass² in the quotient rule)
+    underflowed to NaN. It is finite, and the log-failure's slope in the last
+    maneuver's duration matches central differences."""
+    vel = jnp.array([[0.5, 0.0, 0.4], [0.5, 0.0, -1.3e-6], [0.5, 0.0, 3.06e-5]])
+    wall = [uj.Segment([4.455, 0.0], [4.455, 2.5])]
+
+    def log_fail(dur):
+        return uj.pass_probability(tank, uj.Plan(vel, dur), wall, log_failure=True)
+
+    dur = jnp.array([3.867, 4.557, 0.518])
+    assert float(log_fail(dur)) < -1000
+    g = np.asarray(jax.grad(log_fail)(dur))
+    assert np.all(np.isfinite(g)), g
+    step = 1e-5
+    fd = (float(log_fail(dur.at[2].add(step))) - float(log_fail(dur.at[2].add(-step)))) / (2 * step)
+    assert g[2] == pytest.approx(fd, rel=1e-3)
+
+
 # -- the nonlinear plant -----------------------------------------------------------------
 
 @pytest.mark.slow

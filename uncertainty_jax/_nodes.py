@@ -50,6 +50,7 @@ the mean path through a wall); the Hermite step takes it to the fine grid's.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -196,7 +197,12 @@ def place(knots, m, p, accel, groups, num_nodes):
         logs.append(_log_rates(mp, pp, *walls, 1.0))
     if regions is not None:
         logs.append(_log_rates(mp, pp, *regions.edges, 0.0))
-    rho = jnp.sum(jnp.exp(EXPONENT * jnp.concatenate(logs, -1)), -1)
+    # Scaled by its largest value (the quantiles do not depend on the scale): far from
+    # every edge the density is e^{-400} or less, and the quotient rule's mass² of the
+    # normalisation below underflowed to 0, which made the instants' derivative NaN.
+    log_rho = EXPONENT * jnp.concatenate(logs, -1)
+    top = jax.lax.stop_gradient(jnp.max(log_rho))
+    rho = jnp.sum(jnp.exp(log_rho - jnp.where(jnp.isfinite(top), top, 0.0)), -1)
     cum = jnp.concatenate([jnp.zeros((1,), dtype),
                            jnp.cumsum(0.5 * (rho[1:] + rho[:-1]) * jnp.diff(pilot))])
     even = pilot / total
