@@ -224,22 +224,30 @@ def local_drift_np(vehicle, vel, e):
 
 def ekf_ode_moments(vehicle, velocities, durations, times, rtol=1e-10, atol=1e-14,
                     sigma=False):
-    """The extended (mean-path) moment ODEs integrated with solve_ivp: the noise-free
-    path ṁ = F(m), Σ̇ = A(m)Σ + ΣA(m)ᵀ + W with A by central differences of
-    :func:`local_drift_np`, and the mean's correction δ̇ = Aδ + c, c ≈ ½ tr(∂²F(m)Σ) by
-    central second differences at √3 along the columns of numpy's Cholesky factor of Σ,
-    maneuver by maneuver
-    with (44)-(45). With ``sigma``, A is the average of those Jacobians over the 12
-    points ``m ± √(6 λᵢ) vᵢ`` on Σ's principal axes. ``times`` sorted. Returns the mean
-    ``m + δ`` (K, 6), and the covariance."""
+    """The extended moment ODEs integrated with solve_ivp, maneuver by maneuver with
+    (44)-(45): the noise-free path ṁ = F(m); about the mean μ = m + δ (by default, the
+    third-moment closure)
+
+        δ̇ = A(μ)δ + c,                 c = ½ tr(∂²F(μ)Σ)
+        Σ̇ = (A + ΔA)Σ + Σ(A + ΔA)ᵀ + W + G + Gᵀ,   ΔA = ½ ∂³F(μ):Σ,  G = ½ ∂²F(μ):κ
+        κ̇ = Sym₃(A κ + ∂²F(μ) Σ Σ)
+
+    with ``A`` by central differences of :func:`local_drift_np` (h = 1e-6), ``∂²F`` and
+    ``∂³F`` by hand (for a :class:`Vehicle`, whose only curvature is the kinematics'),
+    and ``c`` by central second differences at √3 along the columns of numpy's Cholesky
+    factor of Σ (the library's rule). With ``sigma``, the statistical linearisation instead:
+    the noise-free path's Jacobian averaged over the 12 points ``m ± √(6 λᵢ) vᵢ`` on Σ's
+    principal axes, ``c`` at ``m``, and no third moments. ``times`` sorted. Returns the
+    mean ``m + δ`` (K, 6), and the covariance."""
     w = np.zeros((6, 6))
     w[:3, :3] = np.asarray(vehicle.noise)
     velocities = np.asarray(velocities, float)
     durations = np.asarray(durations, float)
     times = np.asarray(times, float)
-    mean, cov, delta = np.zeros(6), np.zeros((6, 6)), np.zeros(6)
+    mean, cov, delta, kappa = np.zeros(6), np.zeros((6, 6)), np.zeros(6), np.zeros(216)
     out_m, out_c = np.full((len(times), 6), np.nan), np.full((len(times), 6, 6), np.nan)
     start = 0.0
+    k = np.sqrt(3.0)
     for j, (vel, dur) in enumerate(zip(velocities, durations)):
         def drift(e, vel=vel):
             return local_drift_np(vehicle, vel, e)
@@ -249,41 +257,69 @@ def ekf_ode_moments(vehicle, velocities, durations, times, rtol=1e-10, atol=1e-1
                     for i in range(6)]
             return np.stack(cols, 1)
 
-        def rhs(t, y, drift=drift, jac=jac):
-            e, s, dl = y[:6], y[6:42].reshape(6, 6), y[42:]
-            lam, vec = np.linalg.eigh(0.5 * (s + s.T))
+        def derivatives(e, vel=vel):
+            """∂²F and ∂³F (output first), by hand: the velocity errors' dynamics are
+            linear, and the kinematics' only curvature is R(ψ_e)(ν_r + ν_e)."""
+            n0, n1 = vel[0] + e[0], vel[1] + e[1]
+            c, s_ = np.cos(e[5]), np.sin(e[5])
+            h2, h3 = np.zeros((6, 6, 6)), np.zeros((6, 6, 6, 6))
+            for row, (pp, d0, d1) in ((3, (-c * n0 + s_ * n1, -s_, -c)),
+                                      (4, (-s_ * n0 - c * n1, c, -s_))):
+                h2[row, 5, 5] = pp
+                h2[row, 0, 5] = h2[row, 5, 0] = d0
+                h2[row, 1, 5] = h2[row, 5, 1] = d1
+            # ∂³: ∂ψ³ and ∂ψ²∂n (and permutations)
+            for row, (ppp, dd0, dd1) in ((3, (s_ * n0 + c * n1, -c, s_)),
+                                         (4, (-c * n0 + s_ * n1, -s_, -c))):
+                h3[row, 5, 5, 5] = ppp
+                for i, v in ((0, dd0), (1, dd1)):
+                    h3[row, i, 5, 5] = h3[row, 5, i, 5] = h3[row, 5, 5, i] = v
+            return h2, h3
+
+        def rhs(t, y, drift=drift, jac=jac, derivatives=derivatives):
+            e, s, dl, kp = y[:6], y[6:42].reshape(6, 6), y[42:48], y[48:].reshape(6, 6, 6)
+            s = 0.5 * (s + s.T)
+            lam, vec = np.linalg.eigh(s)
             lam = np.maximum(lam, 0.0)
+            # Cholesky columns for the differences; where Σ is not yet positive definite
+            # (t ≈ 0) its eigen-root instead, with the same limit there (c ≈ 0).
+            try:
+                cols = np.linalg.cholesky(s).T
+            except np.linalg.LinAlgError:
+                cols = (vec * np.sqrt(lam)).T
+            about = e if sigma else e + dl
+            f_mu = drift(about)
+            curv = sum(drift(about + k * c_) - 2 * f_mu + drift(about - k * c_)
+                       for c_ in cols) / (2 * k**2)
             if sigma:
                 root = (vec * np.sqrt(6 * lam)).T
                 a = np.mean([jac(p) for p in np.concatenate([e + root, e - root])], 0)
+                ds = a @ s + s @ a.T + w
+                dk = np.zeros(216)
             else:
-                a = jac(e)
-            f0 = drift(e)
-            # Central differences at √3 σ along the columns of a Cholesky factor (the
-            # library's rule); where Σ is not yet positive definite (t ≈ 0) its
-            # eigen-root instead, with the same limit there (c ≈ 0).
-            try:
-                cols = np.linalg.cholesky(0.5 * (s + s.T)).T
-            except np.linalg.LinAlgError:
-                cols = (vec * np.sqrt(lam)).T
-            k = np.sqrt(3.0)
-            curv = sum(drift(e + k * c_) - 2 * f0 + drift(e - k * c_) for c_ in cols) / (2 * k**2)
-            return np.concatenate([f0, (a @ s + s @ a.T + w).ravel(), a @ dl + curv])
+                a = jac(about)
+                hs, h3 = derivatives(about)
+                da = 0.5 * np.einsum("iade,de->ia", h3, s)
+                g = 0.5 * np.einsum("ide,deb->ib", hs, kp)
+                ds = (a + da) @ s + s @ (a + da).T + w + g + g.T
+                src = np.einsum("ad,dbc->abc", a, kp) + np.einsum("ade,db,ec->abc", hs, s, s)
+                dk = (src + np.transpose(src, (1, 0, 2)) + np.transpose(src, (2, 1, 0))).ravel()
+            return np.concatenate([drift(e), ds.ravel(), a @ dl + curv, dk])
 
         end = start + dur
         sel = ((times >= start) if j == 0 else (times > start)) & (times <= end)
         if dur > 0:
             sol = scipy.integrate.solve_ivp(
-                rhs, (0.0, dur), np.concatenate([mean, cov.ravel(), delta]),
+                rhs, (0.0, dur), np.concatenate([mean, cov.ravel(), delta, kappa]),
                 method="DOP853", rtol=rtol, atol=atol,
                 t_eval=np.unique(np.concatenate([times[sel] - start, [dur]])))
             assert sol.success, sol.message
             for i in np.nonzero(sel)[0]:
                 col = np.argmin(np.abs(sol.t - (times[i] - start)))
-                out_m[i] = sol.y[:6, col] + sol.y[42:, col]
+                out_m[i] = sol.y[:6, col] + sol.y[42:48, col]
                 out_c[i] = sol.y[6:42, col].reshape(6, 6)
             mean, cov = sol.y[:6, -1].copy(), sol.y[6:42, -1].reshape(6, 6).copy()
-            delta = sol.y[42:, -1].copy()
+            delta, kappa = sol.y[42:48, -1].copy(), sol.y[48:, -1].copy()
         if j + 1 < len(durations):
             mean = mean - _jump(vel, velocities[j + 1])
         start = end

@@ -44,49 +44,70 @@ def test_drift_linearises_to_the_papers_coefficients(make):
 
 
 def test_matches_the_moment_odes_integrated_independently(tank, paper):
-    """Against solve_ivp (DOP853, rtol 1e-10) on ṁ = F(m), Σ̇ = A(m)Σ + ΣA(m)ᵀ + W: the
-    second-order steps on 0.1 s agree to ~5e-5 m in the mean and ~5e-4 in the std."""
+    """Against solve_ivp (DOP853, rtol 1e-10) on the moment ODEs of the module docstring
+    (third-moment closure; the reference takes ∂²F and ∂³F by hand): the second-order
+    steps on 0.1 s agree to ~6e-5 m in the mean and ~5e-4 in the std. The mean converges
+    at second order; the std to within 3e-4 of the ODEs, the share of the library's
+    differences at one σ against the exact derivatives."""
     times = np.linspace(0.0, 30.0, 121)
     ref_m, ref_c = ekf_ode_moments(tank, paper.velocities, paper.durations, times)
     out = uj.propagate(tank, paper, times, linearization="mean")
     assert bool(out.valid)
     np.testing.assert_allclose(out.mean, ref_m, atol=1e-4)
-    std, ref_std = np.sqrt(out.cov[1:, [3, 4, 5], [3, 4, 5]]), np.sqrt(ref_c[1:, [3, 4, 5], [3, 4, 5]])
-    np.testing.assert_allclose(std, ref_std, rtol=1e-3)
+
+    def std(c):
+        return np.sqrt(np.diagonal(np.asarray(c)[1:], axis1=1, axis2=2))
+
+    np.testing.assert_allclose(std(out.cov), std(ref_c), rtol=1e-3)
     # Times in any order, off the internal grid; a 4x finer grid is 16x closer (order 2).
     perm = np.random.default_rng(0).permutation(times.size)
     fine = uj.propagate(tank, paper, times[perm], linearization="mean", num_steps=1201)
     inv = np.argsort(perm)
-    for coarse_x, fine_x, ref_x in ((out.mean, fine.mean[inv], ref_m),
-                                    (out.cov, fine.cov[inv], ref_c)):
-        e_coarse = np.abs(np.asarray(coarse_x) - ref_x).max()
-        e_fine = np.abs(np.asarray(fine_x) - ref_x).max()
-        assert e_fine < e_coarse / 10, (e_coarse, e_fine)
+    e_coarse = np.abs(np.asarray(out.mean) - ref_m).max()
+    e_fine = np.abs(np.asarray(fine.mean[inv]) - ref_m).max()
+    assert e_fine < e_coarse / 10, (e_coarse, e_fine)
+    np.testing.assert_allclose(std(fine.cov[inv]), std(ref_c), rtol=5e-4)
 
 
-def test_equals_the_closed_form_where_the_mean_stays_on_the_reference(tank):
+def test_the_closure_on_a_straight_plan_and_its_small_noise_limit(tank):
     """A straight plan at one speed, without model error, keeps m ≡ 0, where both
-    linearisations are the same; the extended steps then reproduce the exact closed form
-    for the covariance, across maneuver ends and zero-duration padding. The mean differs
-    from it by the curvature correction δ alone (cos ψ_e < 1 shortens the progress by
-    about ½ u_r Σ_ψψ per second), as solve_ivp has it; without noise δ = 0 and the
-    means are equal."""
+    linearisations are the same. The covariance is then the closed form's plus the
+    third-moment closure's share, which the ODEs have (3.8 % of the along-track std
+    here: products of two error states, ψ_e·v_e, force it) and which vanishes with the
+    noise, in proportion to W; the steps converge to the ODEs at second order, across
+    maneuver ends and zero-duration padding. The mean differs from the closed form by the
+    curvature correction δ alone (cos ψ_e < 1 shortens the progress by about
+    ½ u_r Σ_ψψ per second); without noise δ = 0 and the moments are the closed form's."""
     plan = uj.Plan([[0.3, 0.0, 0.0], [0.3, 0.0, 0.0], [0.3, 0.0, 0.0]], [4.0, 3.3, 0.0])
     times = np.array([0.0, 1.234, 4.0, 4.0001, 7.3])
-    exact = uj.propagate(tank, plan, times)
-    ext = uj.propagate(tank, plan, times, linearization="mean", num_steps=17)
-    np.testing.assert_allclose(ext.cov, exact.cov, atol=1e-12)
-    np.testing.assert_allclose(ext.reference, exact.reference, atol=1e-12)
-    ref_m, _ = ekf_ode_moments(tank, plan.velocities, plan.durations, times)
-    shift = np.asarray(ext.mean - exact.mean)
-    assert np.abs(shift).max() > 1e-4  # the correction is there, and it is δ (to order 2)
-    err = np.abs(np.asarray(ext.mean) - ref_m).max()
-    finer = uj.propagate(tank, plan, times, linearization="mean", num_steps=65)
-    assert err < 5e-5 and np.abs(np.asarray(finer.mean) - ref_m).max() < err / 10, err
+
+    def std(c):
+        return np.sqrt(np.diagonal(np.asarray(c)[1:], axis1=1, axis2=2))
+
+    effects = []
+    for scale in (1.0, 0.01):
+        vehicle = dataclasses.replace(tank, noise=tank.noise * scale)
+        exact = uj.propagate(vehicle, plan, times)
+        ext = uj.propagate(vehicle, plan, times, linearization="mean", num_steps=17)
+        finer = uj.propagate(vehicle, plan, times, linearization="mean", num_steps=65)
+        np.testing.assert_allclose(ext.reference, exact.reference, atol=1e-12)
+        ref_m, ref_c = ekf_ode_moments(vehicle, plan.velocities, plan.durations, times)
+        effect = np.abs(std(exact.cov) / std(ref_c) - 1).max()
+        err = np.abs(std(ext.cov) / std(ref_c) - 1).max()
+        err_finer = np.abs(std(finer.cov) / std(ref_c) - 1).max()
+        assert err < 0.3 * effect and err_finer < err / 10, (effect, err, err_finer)
+        shift = np.asarray(ext.mean - exact.mean)
+        assert np.abs(shift).max() > 1e-4 * scale  # the correction is there, and it is δ
+        m_err = np.abs(np.asarray(ext.mean) - ref_m).max()
+        assert m_err < 5e-5 * scale
+        assert np.abs(np.asarray(finer.mean) - ref_m).max() < m_err / 10, m_err
+        effects.append(effect)
+    assert effects[0] > 0.03 and effects[1] == pytest.approx(0.01 * effects[0], rel=0.1)
     quiet = dataclasses.replace(tank, noise=jnp.zeros((3, 3)))
-    np.testing.assert_allclose(uj.propagate(quiet, plan, times, linearization="mean",
-                                            num_steps=17).mean,
-                               uj.propagate(quiet, plan, times).mean, atol=1e-12)
+    for field in ("mean", "cov"):
+        np.testing.assert_allclose(getattr(uj.propagate(quiet, plan, times, linearization="mean",
+                                                        num_steps=17), field),
+                                   getattr(uj.propagate(quiet, plan, times), field), atol=1e-12)
 
 
 @pytest.mark.slow

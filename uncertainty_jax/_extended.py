@@ -1,29 +1,44 @@
-"""Moments linearised about the nonlinear mean path (an extended, EKF-style propagation).
+"""Moments linearised about the nonlinear mean path (an extended, EKF-style propagation),
+with the third central moments that the drift's curvature makes (a Gaussian closure at
+fourth order).
 
 The paper linearises the error dynamics about the reference, ``e₀ = 0``. In a turn the
 mean error is not small (the towing tank's mean heading error reaches 0.23 rad in plan
 (48)), and that linearisation then misplaces the mean path and the covariance. Here
 instead, per maneuver, with ``F`` the exact local drift (:func:`._nonlinear.local_drift`),
-``A(e) = ∂F/∂e`` by forward-mode autodiff:
+``A(e) = ∂F/∂e`` by forward-mode autodiff, ``H = ∂²F/∂e²`` and ``μ = m + δ`` the mean:
 
-    ṁ = F(m),        Σ̇ = A(m) Σ + Σ A(m)ᵀ + W,            cf. (32), (40)
-    δ̇ = A(m) δ + ½ tr(∂²F(m) Σ),       E[e₀] ≈ m + δ
+    ṁ = F(m),        δ̇ = A(μ) δ + c,     c = ½ tr(∂²F(μ) Σ),        cf. (32), (40)
+    Σ̇ = (A(μ) + D) Σ + Σ (A(μ) + D)ᵀ + W + G + Gᵀ,
+        D = ½ ∂³F(μ) : Σ,      G_ib = ½ H_ide(μ) κ_deb,
+    κ̇_abc = Sym₃(A_ad κ_dbc + H_ade Σ_db Σ_ec),           E[e₀] = μ = m + δ
 
-``m`` follows the noise-free nonlinear closed loop, the covariance is propagated with the
-Jacobian along it, and ``δ`` is the shift of the mean that the spread itself causes
-through the drift's curvature (``E[F(e)] ≈ F(m) + ½ tr(∂²F Σ)``). These are the first two
-orders of the small-noise expansion about the noise-free path (the linear-noise
-approximation with its mean correction; N. G. van Kampen, *Stochastic Processes in
-Physics and Chemistry*, ch. X; R. Grima, J. Chem. Phys. 133, 035101, 2010). Taking the
-Jacobian at ``m + δ`` instead (the second-order filter's mean fed back) measured
-worse against the nonlinear Monte Carlo: the cross-track std 1.16 % off on plan (48),
-against 0.86 % with the Jacobian along ``m`` (``benchmarks/README.md``).
+``m`` follows the noise-free nonlinear closed loop, and ``δ`` is the shift of the mean
+that the spread itself causes through the drift's curvature (``E[F(e)] ≈ F(μ) +
+½ tr(∂²F Σ)``). The covariance is linearised about the mean, with two terms of the next
+order in the noise: the cubic part of the drift (the expected Jacobian ``E[∂F/∂e] ≈ A +
+½ ∂³F : Σ``) and the third central moments ``κ = E[xxx]`` (``x = e₀ − μ``), which the
+quadratic part of the drift makes of a Gaussian spread, and which feed back into the
+covariance through the same curvature. Fourth cumulants are left out (moments closed as
+Gaussian's at fourth order), so the equations are consistent to fourth order in the
+noise's amplitude (the small-noise expansion; N. G. van Kampen, *Stochastic Processes
+in Physics and Chemistry*, ch. X; the cumulant-neglect closure, e.g. R. Grima, J. Chem.
+Phys. 136, 154105, 2012). Without ``κ`` and ``D`` (the mean correction alone, before
+2026-12-18) the along-track std was up to 7 % short of the nonlinear Monte Carlo on a
+straight leg of the 0.35 rad/s plan, where the mean error is zero and the linearisation
+is the paper's: the products of two error states (``ψ_e·v_e`` in the kinematics) force
+it, which a Gaussian closure of the covariance alone cannot see (third moments of a
+Gaussian vanish). With them, within 1.3 % on every state of the benchmark's plans
+(``benchmarks/README.md``, ``fidelity.py``). At ``W → 0`` all three corrections vanish
+(in proportion to ``W``) and the moments are the noise-free path's linearisation.
 
 The transition rule (44)-(45) between maneuvers is exact for the nonlinear loop too
-(``δ`` and ``Σ`` do not jump). At ``m ≡ 0`` (a straight plan without model error) the
-covariance is the paper's exactly; the mean is not, by ``δ``: the heading's spread alone
-shortens the progress (``cos ψ_e < 1``), by about ``½ u_r Σ_ψψ`` per second before the
-feedback.
+(``δ``, ``Σ`` and ``κ`` do not jump). At ``m ≡ 0`` (a straight plan without model
+error) the covariance is the paper's plus the closure's share, which the ODEs have; the
+mean is not the paper's either, by ``δ``: the heading's spread alone shortens the
+progress (``cos ψ_e < 1``), by about ``½ u_r Σ_ψψ`` per second before the feedback.
+``linearization="sigma"`` takes the statistical linearisation for ``A`` instead, about
+``m``, without ``κ`` and ``D``.
 
 **Discretisation**, on a grid of steps of length ``h``, each step within one maneuver
 (of constant ``A₀``, ``d``), exact for the linear part and stiffly stable:
@@ -33,13 +48,22 @@ feedback.
   ``m⁺ = Φm + G(d + ½(N(m) + N(m*)))``;
 - covariance, splitting ``A(m) = A₀ + ΔA``: the exact reference-linear flow
   ``Σ ← ΦΣΦᵀ + Q`` (the operators of ``_transition``) and ``Σ ← BΣBᵀ`` with
-  ``B = e^{hΔA(m_mid)}`` (a third-order series; ``‖hΔA‖`` is small), in alternating
+  ``B = e^{hΔA}``, ``ΔA = A(m_mid + δ) − A₀`` (a third-order series; ``‖hΔA‖`` is small), in alternating
   order from step to step, so that every pair of steps is a symmetric composition; the
   partial step to a requested time (:func:`moments_at`) is a Strang step;
 - the correction ``δ``, split the same way (``δ ← BΦδ + BGc`` or ``ΦBδ + Gc``), with
   ``c = ½ tr(∂²F Σ)`` by central differences (:func:`curvature_drift`) once per pair of
   steps, at the point between them (the midpoint rule over the pair); in the partial
-  step at the step's midpoint, with the mean of its two covariances.
+  step at the step's midpoint, with the mean of its two covariances;
+- the closure, once per pair of steps at the point between them, about ``μ = m + δ``
+  (``δ`` extrapolated there by its rate over the pair before; in the steps, the
+  Jacobian too) with that point's covariance: ``c`` and ``D = ∂c/∂μ`` (the
+  same differences of the Jacobian, forward mode), the Hessian by central differences
+  at one standard deviation along each state (:func:`drift_hessian`); ``κ`` carried by
+  the pair's flow with its source by the trapezoid rule, and the covariance's source
+  ``DΣ + G`` (+ transposes) by the midpoint rule, carried to the pair's end by the
+  second step's flow (:func:`scan_events`); in the partial step to a requested time,
+  the covariance's source at its pair's rate, and ``κ`` left as it is.
 
 All are second order in ``h``: on plan (48) with 0.1 s steps the cross-track std is
 within 3·10⁻⁴ (relative) of ``solve_ivp`` on the ODEs above, 4·10⁻⁵ at 0.05 s (tests).
@@ -156,14 +180,15 @@ def grid_schedule(a0, w, velocities, durations, num_times, squarings):
                         jnp.asarray(4 * num), jnp.all(ok_ops))
 
 
-def mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h, cov=None):
+def mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h, cov=None, shift=None):
     """One step of the noise-free path, and the linearisation along it; see the module
     docstring.
 
     Returns ``(m⁺, Bᵀ, m_mid)``: the new point of the path (before any jump); the
     transpose of ``B = e^{hΔA}`` with ``ΔA = A − A₀``, the factor that the linearised
     error's flow adds to the reference-linear one; and the step's midpoint.
-    ``A`` is the Jacobian at ``m_mid``; given the covariance ``cov``
+    ``A`` is the Jacobian at ``m_mid + shift`` (the mean, with the correction ``δ`` as
+    ``shift``); given the covariance ``cov``
     (``linearization="sigma"``), it is the statistical linearisation ``E[∂F/∂e]`` over
     ``N(m_mid, Σ)`` (which by Stein's lemma makes ``E[F(e)(e − m)ᵀ] = E[∂F/∂e] Σ`` in
     the covariance equation), by the unscented points of :func:`sigma_points`.
@@ -180,7 +205,7 @@ def mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h, cov=None):
     new = lin + mv(gg, dj + 0.5 * (n0 + n(pred)))
     mid = 0.5 * (m + new)
     if cov is None:
-        jac = local_jacobian_t(vehicle, trim, nu, mid)
+        jac = local_jacobian_t(vehicle, trim, nu, mid if shift is None else mid + shift)
     else:
         jac = jnp.mean(jax.vmap(lambda e: local_jacobian_t(vehicle, trim, nu, e))(
             sigma_points(mid, cov)), axis=0)
@@ -215,6 +240,100 @@ def curvature_drift(vehicle, trims, velocities, j, mid, cov_a, cov_b):
     f = jax.vmap(lambda e: local_drift(vehicle, trim, nu, e))(pts)
     f0 = local_drift(vehicle, trim, nu, mid)
     return (jnp.sum(f, axis=0) - 2 * mid.shape[-1] * f0) / (2 * CURVATURE_STEP**2)
+
+
+def curvature_and_slope(vehicle, trims, velocities, j, mid, cov):
+    """``c`` of :func:`curvature_drift` at ``mid`` (6,), and its derivative in ``mid``
+    transposed, rows ``∂c/∂mᵢ`` (6, 6): the same differences of the Jacobian, so
+    ``∂c/∂m ≈ ½ ∂³F : Σ``, the change of the expected Jacobian ``E[∂F/∂e]`` with the
+    spread (the cubic term of the drift in the covariance's equation)."""
+    def c_of(x):
+        return curvature_drift(vehicle, trims, velocities, j, x, cov, cov)
+
+    basis = jnp.eye(6, dtype=mid.dtype)
+    c = c_of(mid)
+    slope_t = jax.vmap(lambda v: jax.jvp(c_of, (mid,), (v,))[1])(basis)
+    return c, slope_t
+
+
+#: Steps of the differences of :func:`drift_hessian`, in standard deviations of each
+#: state (so that they average a curvature that jumps, as :func:`curvature_drift` does),
+#: with a floor in the states' own units where a state has no spread yet.
+HESSIAN_STEP = 1.0
+HESSIAN_FLOOR = 1e-3
+
+
+def _hessian_points():
+    """Offsets of the differences of :func:`drift_hessian` in units of each state's step:
+    the centre, ±eₐ for each axis, and ±(eₐ + e_b) for each pair a < b."""
+    import numpy as np
+
+    eye = np.eye(6)
+    pts = [np.zeros(6)] + [sgn * eye[a] for a in range(6) for sgn in (1, -1)]
+    pairs = [(a, b) for a in range(6) for b in range(a + 1, 6)]
+    for a, b in pairs:
+        pts += [eye[a] + eye[b], -eye[a] - eye[b]]
+    return np.asarray(pts), pairs
+
+
+def drift_hessian(vehicle, trims, velocities, j, mid, cov):
+    """``∂²F/∂e²`` at ``mid``, (6, 6, 6) with the output first, by central differences
+    of the drift with steps ``sₐ = HESSIAN_STEP·(Σₐₐ + HESSIAN_FLOOR²)^½`` along each
+    state (43 evaluations), with ``F(±ₐ)`` for ``F(m ± sₐeₐ)``::
+
+        H[:, a, a] = (F(+ₐ) + F(−ₐ) − 2F(m)) / sₐ²
+        H[:, a, b] = (F(m + sₐeₐ + s_b e_b) + F(m − sₐeₐ − s_b e_b)
+                      − F(+ₐ) − F(−ₐ) − F(+_b) − F(−_b) + 2F(m)) / (2 sₐ s_b)
+
+    both second order in the steps. Exact for a quadratic drift; for drag ``|v|v`` at
+    ``v = 0`` it is 0 (the kink averaged), not the sign of ``v``'s rounding."""
+    import numpy as np
+
+    trim, nu = trims.at(j), velocities[j]
+    offsets, pairs = _hessian_points()
+    step = HESSIAN_STEP * jnp.sqrt(jnp.diagonal(cov) + HESSIAN_FLOOR**2)
+    pts = mid + jnp.asarray(offsets, mid.dtype) * step
+    f = jax.vmap(lambda e: local_drift(vehicle, trim, nu, e))(pts)  # (43, 6)
+    f0, axes, cross = f[0], f[1:13].reshape(6, 2, 6), f[13:].reshape(len(pairs), 2, 6)
+    sums = axes[:, 0] + axes[:, 1] - 2 * f0  # (6, 6): [a, out], sₐ² H[:, a, a]
+    diag = sums / step[:, None] ** 2
+    a_idx, b_idx = np.asarray(pairs).T
+    off = ((cross[:, 0] + cross[:, 1] - 2 * f0 - sums[a_idx] - sums[b_idx])
+           / (2 * step[a_idx] * step[b_idx])[:, None])  # (15, 6)
+    hess = jnp.zeros((6, 6, 6), mid.dtype)
+    hess = hess.at[:, np.arange(6), np.arange(6)].set(diag.T)
+    hess = hess.at[:, a_idx, b_idx].set(off.T).at[:, b_idx, a_idx].set(off.T)
+    return hess
+
+
+#: Size of the correction state carried along the extended scan: the mean's correction
+#: ``δ`` (6), its rate over the last pair of steps (6; the closure is taken about
+#: ``m + δ`` at the pair's midpoint, ``δ`` extrapolated there), and the third central
+#: moments ``κ`` (6·6·6, flattened).
+CORRECTION_SIZE = 6 + 6 + 216
+
+
+def flow3(p_t, k):
+    """``κ ← P ⊗ P ⊗ P κ`` (each index of the third moments carried by the flow ``P``),
+    given ``Pᵀ`` (6, 6); as broadcast-reduces (see :mod:`._linalg`)."""
+    k = jnp.sum(p_t[..., :, :, None, None] * k[..., :, None, :, :], axis=-4)  # [a, j, k]
+    k = jnp.sum(k[..., :, :, None, :] * p_t[..., None, :, :, None], axis=-3)  # [a, b, k]
+    return jnp.sum(k[..., :, :, :, None] * p_t[..., None, None, :, :], axis=-2)
+
+
+def third_moment_source(hess, cov):
+    """``d κ/dt``'s source from the drift's curvature, ``Sym₃(Hₐ_de Σ_db Σ_ec)``: the
+    third central moments that the quadratic part of the drift makes of a Gaussian
+    spread (the fourth moments closed as Gaussian's)."""
+    t = jnp.sum(hess[..., :, :, None, :] * cov[..., None, :, :, None], axis=-3)  # [a, b, e]
+    s = jnp.sum(t[..., :, :, :, None] * cov[..., None, None, :, :], axis=-2)
+    return s + jnp.swapaxes(s, -3, -2) + jnp.swapaxes(s, -3, -1)
+
+
+def third_moment_drift(hess, kappa):
+    """``½ H_ide κ_deb`` (6, 6): the covariance's rate from the third moments through
+    the drift's curvature."""
+    return 0.5 * mm(hess.reshape(hess.shape[:-2] + (36,)), kappa.reshape(kappa.shape[:-3] + (36, 6)))
 
 
 def cholesky_psd(s):
@@ -305,27 +424,30 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
     ok = checks[0][0] & checks[1][0]
     mean0 = jnp.where(ok, mean0, jnp.nan)
     cov0 = jnp.where(ok, cov0, jnp.nan)
-    means, covs, deltas = scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0,
-                                      statistical)
-    return sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, deltas
+    means, covs, deltas, _, rates = scan_events(vehicle, trims, a0, d, velocities, sched,
+                                                mean0, cov0, statistical)
+    return sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, (deltas, rates)
 
 
 def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistical,
                 delta0=None):
     """The mean path, covariance and correction ``δ`` after every event of ``sched``
-    (after its jump, if any): (E, 6), (E, 21) packed, (E, 6), from ``δ = delta0`` (zero
-    by default) at the start. ``trims``, ``a0``, ``d``,
+    (after its jump, if any): (E, 6), (E, 21) packed, (E, 6), and the correction state
+    at the end, ``[δ, κ]`` (CORRECTION_SIZE,), from ``delta0`` (zero by default) at the
+    start. ``trims``, ``a0``, ``d``,
     ``velocities`` are per maneuver (``sched.idx`` indexes them); ``sched.op_index``
     indexes the operator tables ``sched.phi``, ``sched.q``, ``sched.g``, whose row
     ``sched.idle`` is a step of zero length. Any schedule of this form serves: a plan's
     (:func:`grid_schedule`) or a maneuver library's, built from operators computed once
     per trim (:mod:`._library_risk`)."""
+    closure = not statistical
 
     def one(carry, x):
-        m, cov = carry
+        m, cov, dl, rate_dl = carry
         j, f, h, jump, b_first = x
         new, b_t, _ = mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h,
-                                cov if statistical else None)
+                                cov if statistical else None,
+                                dl + 0.5 * h * rate_dl if closure else None)
         # B after the linear flow, ``B(ΦΣΦᵀ + Q)Bᵀ``, or before it, ``Φ(BΣBᵀ)Φᵀ + Q``:
         # one expression with the factors chosen by ``b_first``, so that the step is
         # traced (and compiled) once for both. Only the triangles are stored
@@ -335,24 +457,53 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
         cov = (transposed_sandwich(second, transposed_sandwich(first, cov)
                                    + jnp.where(b_first, 0.0, q)) + jnp.where(b_first, q, 0.0))
         new = new - jnp.where(jump, sched.jumps[j], 0.0)
-        return (new, cov), (new, cov, b_t)
+        return (new, cov, dl + h * rate_dl, rate_dl), (new, cov, b_t, mm(first, second))
 
     def pair(carry, x):
         # Two steps, the correction B after the linear flow, then before it: a
         # symmetric composition, second order like Strang's, at 2/3 of its products.
-        m, cov, dl = carry
+        m, cov, corr = carry
+        dl, rate_dl, kappa = corr[:6], corr[6:12], corr[12:].reshape(6, 6, 6)
         x1, x2 = jax.tree.map(lambda v: v[0], x), jax.tree.map(lambda v: v[1], x)
-        _, (ms, covs, bs) = jax.lax.scan(one, (m, cov), x + (jnp.array([False, True]),))
-        (m1, m2), (cov1, cov2), (b1, b2) = ms, covs, bs
-        # δ̇ = A(m)δ + c, split as the covariance is, with c at the pair's midpoint (the
-        # midpoint rule over the two steps: second order, at one evaluation per pair).
-        c = curvature_drift(vehicle, trims, velocities, x2[0], m1, cov1, cov1)
-        f1, f2 = x1[1], x2[1]
+        _, (ms, covs, bs, flows) = jax.lax.scan(one, (m, cov, dl, rate_dl),
+                                                 x + (jnp.array([False, True]),))
+        (m1, m2), (cov1, cov2), (b1, b2), (p1_t, p2_t) = ms, covs, bs, flows
+        f1, f2, h1, h2 = x1[1], x2[1], x1[2], x2[2]
+        if closure:
+            # At the pair's midpoint, about the mean m + δ: the mean's curvature drift c
+            # and its slope (the cubic term), the drift's Hessian, the third moments'
+            # source; κ carried by the steps' flows with that source (midpoint), and the
+            # covariance's source from the cubic term and from κ (midpoint rule, carried
+            # to the pair's end by the second step's flow).
+            j2 = x2[0]
+            mu = m1 + dl + h1 * rate_dl
+            c, slope_t = curvature_and_slope(vehicle, trims, velocities, j2, mu, cov1)
+            hess = drift_hessian(vehicle, trims, velocities, j2, mu, cov1)
+            src3 = third_moment_source(hess, cov1)
+            half = 0.5 * (h1 + h2) * src3
+            k_end = flow3(mm(p1_t, p2_t), kappa + half) + half
+            g = third_moment_drift(hess, 0.5 * (kappa + k_end))
+            rate = mm(mt(slope_t), cov1) + g
+            rate = rate + mt(rate)
+            cov1 = cov1 + h1 * rate
+            cov2 = cov2 + (h1 + h2) * transposed_sandwich(p2_t, rate)
+            packed_rate = pack_sym(rate)
+            kappa = k_end
+        else:
+            # δ̇ = A(m)δ + c, split as the covariance is, with c at the pair's midpoint
+            # (the midpoint rule over the two steps: second order, at one evaluation per
+            # pair).
+            c = curvature_drift(vehicle, trims, velocities, x2[0], m1, cov1, cov1)
+            packed_rate = jnp.zeros((21,), m1.dtype)
         dl1 = mtv(b1, mv(sched.phi[f1], dl) + mv(sched.g[f1], c))
         dl2 = mv(sched.phi[f2], mtv(b2, dl1)) + mv(sched.g[f2], c)
-        return (m2, cov2, dl2), (jnp.stack([m1, m2]),
-                                 jnp.stack([pack_sym(cov1), pack_sym(cov2)]),
-                                 jnp.stack([dl1, dl2]))
+        span = h1 + h2
+        rate_dl = jnp.where(span > 0, (dl2 - dl) / jnp.where(span > 0, span, 1.0), rate_dl)
+        corr = jnp.concatenate([dl2, rate_dl, kappa.reshape(-1)])
+        return (m2, cov2, corr), (jnp.stack([m1, m2]),
+                                  jnp.stack([pack_sym(cov1), pack_sym(cov2)]),
+                                  jnp.stack([dl1, dl2]),
+                                  jnp.stack([packed_rate, packed_rate]))
 
     xs = (sched.idx, sched.op_index, sched.h, sched.jump)
     events = sched.h.shape[0]
@@ -360,12 +511,15 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
         xs = (jnp.append(xs[0], xs[0][-1]), jnp.append(xs[1], sched.idle),
               jnp.append(xs[2], 0.0), jnp.append(xs[3], False))
     xs = jax.tree.map(lambda v: v.reshape((-1, 2) + v.shape[1:]), xs)
-    delta0 = jnp.zeros_like(mean0) if delta0 is None else delta0
-    _, (means, covs, deltas) = jax.lax.scan(pair, (mean0, cov0, delta0), xs)
+    if delta0 is None:
+        delta0 = jnp.zeros((CORRECTION_SIZE,), mean0.dtype)
+    (_, _, corr_end), (means, covs, deltas, rates) = jax.lax.scan(
+        pair, (mean0, cov0, delta0), xs)
     means = means.reshape((-1, 6))[:events]
     covs = covs.reshape((-1, covs.shape[-1]))[:events]
     deltas = deltas.reshape((-1, 6))[:events]
-    return means, covs, deltas
+    rates = rates.reshape((-1, rates.shape[-1]))[:events]
+    return means, covs, deltas, corr_end, rates
 
 
 def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarings,
@@ -382,7 +536,7 @@ def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarin
     ``idx`` is the maneuver of each time (left limits on boundaries, as in
     :func:`propagate`).
     """
-    sched, _, checks, late, mean0, cov0, means, covs, deltas = _run(
+    sched, _, checks, late, mean0, cov0, means, covs, (deltas, _) = _run(
         vehicle, velocities, durations, num_times, mean0, cov0, squarings, statistical)
     mean = jnp.concatenate([mean0[None], (means + deltas)[sched.place]])
     cov = jnp.concatenate([cov0[None], unpack_sym(covs[sched.place], 6)])
@@ -404,7 +558,7 @@ def knot_moments(vehicle, velocities, durations, num_steps, mean0, cov0, squarin
     each knot (they differ at maneuver ends, where the state jumps and the dynamics
     change): ``((mean, idx, rate) left, rate right)``, for the velocity's slopes in
     :mod:`._nodes`."""
-    sched, (_, _, _, trims), checks, late, mean0, cov0, means, covs, deltas = _run(
+    sched, (_, _, _, trims), checks, late, mean0, cov0, means, covs, (deltas, _) = _run(
         vehicle, velocities, durations, num_steps, mean0, cov0, squarings, statistical)
     # Every event but the last, which is the plan's end a second time (the last
     # maneuver's end, after the grid's last time).
@@ -439,7 +593,7 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
 
     **Returns:** ``(mean (K, 6), cov (K, 6, 6), reference (K, 3), result ())``.
     """
-    sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, deltas = _run(
+    sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, (deltas, rates) = _run(
         vehicle, velocities, durations, num_steps, mean0, cov0, squarings, statistical)
     num = durations.shape[0]
     ends = jnp.cumsum(durations)
@@ -460,20 +614,23 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
     m = jnp.where(at_origin[:, None], mean0, means[event])
     cov = jnp.where(at_origin[:, None, None], cov0, unpack_sym(covs[event], 6))
     dl = jnp.where(at_origin[:, None], 0.0, deltas[event])
+    closure_rate = jnp.where(at_origin[:, None, None], 0.0, unpack_sym(rates[event], 6))
     h = times - base_t  # >= 0 by the choice of base; unclipped, for exact derivatives
     phi_h, g_h, q_h, ok_ops = transition(a0[idx], None, w, 0.5 * h, squarings,
                                          integral=True)
     tables = sched._replace(phi=mm(phi_h, phi_h), g=g_h + mm(phi_h, g_h))
     rows = jnp.arange(times.shape[0])
-    new, b_t, mid = jax.vmap(lambda m_, j, f, h_, c_: mean_step(
+    new, b_t, mid = jax.vmap(lambda m_, j, f, h_, c_, dl_: mean_step(
         vehicle, trims, a0, d, velocities, tables, m_, j, f, h_,
-        c_ if statistical else None))(m, idx, rows, h, cov)
+        c_ if statistical else None, None if statistical else dl_))(m, idx, rows, h, cov, dl)
     cov_new = flow_cov(phi_h, b_t, q_h, cov)
+    point = mid if statistical else mid + dl
     c = jax.vmap(lambda j, mid_, ca, cb: curvature_drift(vehicle, trims, velocities, j, mid_,
-                                                         ca, cb))(idx, mid, cov, cov_new)
+                                                         ca, cb))(idx, point, cov, cov_new)
     half = mv(g_h, c)  # Strang, as flow_cov: half a step, B, half a step
     dl = mv(phi_h, mtv(b_t, mv(phi_h, dl) + half)) + half
-    new, cov = new + dl, cov_new
+    # The closure's covariance source over the partial step, at its pair's rate.
+    new, cov = new + dl, cov_new + h[:, None, None] * closure_rate
     # The heading check covers the whole internal grid, not only the requested times.
     finite, heading = moment_checks(new, cov)
     heading = (heading[0] & jnp.all(jnp.abs((means + deltas)[:, 5]) < MAX_HEADING_ERROR),

@@ -60,7 +60,8 @@ from . import _checks
 from ._crossings import position_moments, velocity_slope
 from ._dynamics import error_dynamics, hurwitz
 from ._estimators import ESTIMATORS, group_obstacles
-from ._extended import MAX_HEADING_ERROR, GridSchedule, moment_checks, scan_events
+from ._extended import (CORRECTION_SIZE, MAX_HEADING_ERROR, GridSchedule, moment_checks,
+                        scan_events)
 from ._jit import jit
 from ._linalg import congruence, mv, unpack_sym
 from ._moments import RESULTS, result_code
@@ -142,7 +143,7 @@ def sequence_moments(vehicle, tables, velocities, seq, mean0, cov0, linearizatio
                              jnp.arange(num) * n_e + n_e - 1,
                              jnp.concatenate([idx[:1], idx]), None, tables.phi, tables.q,
                              tables.g, jumps, jnp.asarray(idle), jnp.asarray(True))
-        means, covs, deltas = scan_events(vehicle, tables.trims.at(seq), tables.a0[seq],
+        means, covs, deltas, _, _ = scan_events(vehicle, tables.trims.at(seq), tables.a0[seq],
                                           tables.d[seq], vel, sched, mean0, cov0,
                                           linearization == "sigma")
         keep = np.flatnonzero(real)
@@ -199,7 +200,7 @@ def library_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, es
                 estimator=estimator, linearization=linearization, nodes=nodes)
             return end, (terms, start, finite, heading)
 
-        state = (mean0, cov0, jnp.zeros_like(mean0), jnp.zeros((3,), dtype))
+        state = (mean0, cov0, jnp.zeros((CORRECTION_SIZE,), dtype), jnp.zeros((3,), dtype))
         _, (path, start, finite, heading) = jax.lax.scan(
             maneuver, state, (s, jnp.concatenate([s[:1], s[:-1]])))
         return _combine(tables, path, jax.tree.map(lambda x: x[0], start),
@@ -278,7 +279,7 @@ def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
     """One maneuver of trim ``trim`` from the state at its start (after the transition
     jump): the moments after each of its ``n`` steps, ``(mean (n, 6), cov (n, 6, 6))``
     (the mean with its correction ``δ``), the reference poses (n, 3), and the state at
-    its end ``(mean, cov, δ)`` before any jump: the steps of :func:`sequence_moments`
+    its end ``(mean, cov, [δ, κ])`` before any jump: the steps of :func:`sequence_moments`
     for one maneuver."""
     n = tables.arcs.shape[1]
     if linearization == "reference":
@@ -297,12 +298,12 @@ def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
                              jnp.zeros((n + 1,), jnp.int32), None, tables.phi, tables.q,
                              tables.g, jnp.zeros((1, 6), mean.dtype),
                              jnp.asarray(tables.h.shape[0]), jnp.asarray(True))
-        means, packed, deltas = scan_events(
+        means, packed, deltas, corr_end, _ = scan_events(
             vehicle, tables.trims.at(trim[None]), tables.a0[trim][None],
             tables.d[trim][None], velocities[trim][None], sched, mean, cov,
             linearization == "sigma", delta0=delta)
         covs = unpack_sym(packed, 6)
-        end = (means[-1], covs[-1], deltas[-1])
+        end = (means[-1], covs[-1], corr_end)
         means = means + deltas
     reference = compose(pose, tables.arcs[trim])
     return means, covs, reference, end
@@ -331,7 +332,7 @@ def _piece(vehicle, tables, velocities, groups, l, prev_l, m, c, dl, pose, *, es
     m = m.at[:3].add(velocities[prev_l] - velocities[l])  # the jump (44) into it
     means, covs, reference, end = maneuver_piece(vehicle, tables, velocities, l, m, c, dl,
                                                  pose, linearization)
-    means = jnp.concatenate([(m + dl)[None], means])
+    means = jnp.concatenate([(m + dl[:6])[None], means])
     covs = jnp.concatenate([c[None], covs])
     reference = jnp.concatenate([pose[None], reference])
     nu_r = jnp.broadcast_to(velocities[l], reference.shape)
@@ -461,7 +462,8 @@ def tree_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, estim
     # (Under a trace, e.g. a derivative with respect to the obstacles, with jax.numpy.)
     xp = np if _checks.is_concrete(mean0, cov0, *jax.tree.leaves((vehicle, obstacles))) \
         else jnp
-    state = tuple(xp.asarray(x)[None] for x in (mean0, cov0, jnp.zeros_like(mean0),
+    state = tuple(xp.asarray(x)[None] for x in (mean0, cov0,
+                                                 jnp.zeros((CORRECTION_SIZE,), dtype),
                                                  jnp.zeros((3,), dtype)))
     terms, starts, finite, heading = [], None, [], []
     for k, (parent, trim) in enumerate(zip(tree.parent, tree.trim)):
