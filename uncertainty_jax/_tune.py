@@ -11,7 +11,8 @@ The problem, in the box-normalised variables ``z = (x − lo)/(hi − lo) ∈ [0
 
 ``P_pass`` is :func:`pass_probability` with ``log_failure=True`` (accurate where
 ``P_pass ≈ 1``), ``logit(q) = log(q/(1 − q))`` (with ``P_pass`` floored at
-``LOGIT_FLOOR``), the end pose the exact reference's. The logit is ``log(1 − P_pass)``
+``LOGIT_FLOOR``, and ``log(1 − P_pass)`` at ``FAILURE_FLOOR``, below which the
+constraint is flat), the end pose the exact reference's. The logit is ``log(1 − P_pass)``
 near ``P_pass = 1`` and ``−log P_pass`` near 0, where ``log(1 − P_pass)`` is flat: a
 start whose mean path runs through an obstacle is still steered out. The constraints
 and their Jacobians come from one jitted program (reverse mode through the risk, forward mode through the
@@ -87,6 +88,11 @@ RESTORATION_STEPS = 50
 RESTORATION_MARGIN = 0.05
 #: P_pass below this counts as this in the risk constraint's logit (finite gradients).
 LOGIT_FLOOR = 1e-12
+#: log P_fail below this counts as this (no gradient): the log of a tiny failure
+#: probability falls like −d²/2σ² with the corridor's distance d from the obstacles, and
+#: SLSQP's linearisation of a constraint satisfied by thousands of nats still blocked its
+#: steps (an Otter tune stopped at 16.8 s after 50 iterations, the optimum 9.75 s).
+FAILURE_FLOOR = -50.0
 
 
 def _prune_schedule(count):
@@ -147,7 +153,8 @@ def _evaluate_one(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, logit_
     # the optimiser is steered back by the other iterates, never handed a NaN.
     bad = ~jnp.isfinite(lf)
     lf = jnp.where(bad, 0.0, lf)
-    g_lf = jnp.where(bad | ~jnp.isfinite(g_lf), 0.0, g_lf)
+    g_lf = jnp.where(bad | ~jnp.isfinite(g_lf) | (lf < FAILURE_FLOOR), 0.0, g_lf)
+    lf = jnp.maximum(lf, FAILURE_FLOOR)
     # The risk constraint on the logit of the failure probability, log((1 − P)/P): it is
     # log(1 − P) where P_pass ≈ 1 (accurate there, from log_failure), and −log P where
     # P_pass ≈ 0, whose gradient ∇P/P still steers a plan whose mean path runs through
