@@ -56,8 +56,8 @@ progress (``cos ψ_e < 1``), by about ``½ u_r Σ_ψψ`` per second before the f
   steps, at the point between them (the midpoint rule over the pair); in the partial
   step at the step's midpoint, with the mean of its two covariances;
 - the closure, once per pair of steps at the point between them, about ``μ = m + δ``
-  (``δ`` extrapolated there by its rate over the pair before; in the steps, the
-  Jacobian too) with that point's covariance: ``c`` and ``D = ∂c/∂μ`` (the
+  (``δ`` at the pair's start; in the steps, the Jacobian too; extrapolating ``δ`` to
+  the midpoint by its last rate measured no different) with that point's covariance: ``c`` and ``D = ∂c/∂μ`` (the
   same differences of the Jacobian, forward mode), the Hessian by central differences
   at one standard deviation along each state (:func:`drift_hessian`); ``κ`` carried by
   the pair's flow with its source by the trapezoid rule, and the covariance's source
@@ -75,6 +75,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._dynamics import error_dynamics, trim_checks
 from ._linalg import (congruence, mm, mt, mtv, mv, pack_sym, sym,
@@ -266,8 +267,6 @@ HESSIAN_FLOOR = 1e-3
 def _hessian_points():
     """Offsets of the differences of :func:`drift_hessian` in units of each state's step:
     the centre, ±eₐ for each axis, and ±(eₐ + e_b) for each pair a < b."""
-    import numpy as np
-
     eye = np.eye(6)
     pts = [np.zeros(6)] + [sgn * eye[a] for a in range(6) for sgn in (1, -1)]
     pairs = [(a, b) for a in range(6) for b in range(a + 1, 6)]
@@ -287,8 +286,6 @@ def drift_hessian(vehicle, trims, velocities, j, mid, cov):
 
     both second order in the steps. Exact for a quadratic drift; for drag ``|v|v`` at
     ``v = 0`` it is 0 (the kink averaged), not the sign of ``v``'s rounding."""
-    import numpy as np
-
     trim, nu = trims.at(j), velocities[j]
     offsets, pairs = _hessian_points()
     step = HESSIAN_STEP * jnp.sqrt(jnp.diagonal(cov) + HESSIAN_FLOOR**2)
@@ -307,10 +304,8 @@ def drift_hessian(vehicle, trims, velocities, j, mid, cov):
 
 
 #: Size of the correction state carried along the extended scan: the mean's correction
-#: ``δ`` (6), its rate over the last pair of steps (6; the closure is taken about
-#: ``m + δ`` at the pair's midpoint, ``δ`` extrapolated there), and the third central
-#: moments ``κ`` (6·6·6, flattened).
-CORRECTION_SIZE = 6 + 6 + 216
+#: ``δ`` (6) and the third central moments ``κ`` (6·6·6, flattened).
+CORRECTION_SIZE = 6 + 216
 
 
 def flow3(p_t, k):
@@ -443,11 +438,10 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
     closure = not statistical
 
     def one(carry, x):
-        m, cov, dl, rate_dl = carry
+        m, cov, dl = carry
         j, f, h, jump, b_first = x
         new, b_t, _ = mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h,
-                                cov if statistical else None,
-                                dl + 0.5 * h * rate_dl if closure else None)
+                                cov if statistical else None, dl if closure else None)
         # B after the linear flow, ``B(ΦΣΦᵀ + Q)Bᵀ``, or before it, ``Φ(BΣBᵀ)Φᵀ + Q``:
         # one expression with the factors chosen by ``b_first``, so that the step is
         # traced (and compiled) once for both. Only the triangles are stored
@@ -457,15 +451,15 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
         cov = (transposed_sandwich(second, transposed_sandwich(first, cov)
                                    + jnp.where(b_first, 0.0, q)) + jnp.where(b_first, q, 0.0))
         new = new - jnp.where(jump, sched.jumps[j], 0.0)
-        return (new, cov, dl + h * rate_dl, rate_dl), (new, cov, b_t, mm(first, second))
+        return (new, cov, dl), (new, cov, b_t, mm(first, second))
 
     def pair(carry, x):
         # Two steps, the correction B after the linear flow, then before it: a
         # symmetric composition, second order like Strang's, at 2/3 of its products.
         m, cov, corr = carry
-        dl, rate_dl, kappa = corr[:6], corr[6:12], corr[12:].reshape(6, 6, 6)
+        dl, kappa = corr[:6], corr[6:].reshape(6, 6, 6)
         x1, x2 = jax.tree.map(lambda v: v[0], x), jax.tree.map(lambda v: v[1], x)
-        _, (ms, covs, bs, flows) = jax.lax.scan(one, (m, cov, dl, rate_dl),
+        _, (ms, covs, bs, flows) = jax.lax.scan(one, (m, cov, dl),
                                                  x + (jnp.array([False, True]),))
         (m1, m2), (cov1, cov2), (b1, b2), (p1_t, p2_t) = ms, covs, bs, flows
         f1, f2, h1, h2 = x1[1], x2[1], x1[2], x2[2]
@@ -476,7 +470,7 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
             # covariance's source from the cubic term and from κ (midpoint rule, carried
             # to the pair's end by the second step's flow).
             j2 = x2[0]
-            mu = m1 + dl + h1 * rate_dl
+            mu = m1 + dl
             c, slope_t = curvature_and_slope(vehicle, trims, velocities, j2, mu, cov1)
             hess = drift_hessian(vehicle, trims, velocities, j2, mu, cov1)
             src3 = third_moment_source(hess, cov1)
@@ -497,9 +491,7 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
             packed_rate = jnp.zeros((21,), m1.dtype)
         dl1 = mtv(b1, mv(sched.phi[f1], dl) + mv(sched.g[f1], c))
         dl2 = mv(sched.phi[f2], mtv(b2, dl1)) + mv(sched.g[f2], c)
-        span = h1 + h2
-        rate_dl = jnp.where(span > 0, (dl2 - dl) / jnp.where(span > 0, span, 1.0), rate_dl)
-        corr = jnp.concatenate([dl2, rate_dl, kappa.reshape(-1)])
+        corr = jnp.concatenate([dl2, kappa.reshape(-1)])
         return (m2, cov2, corr), (jnp.stack([m1, m2]),
                                   jnp.stack([pack_sym(cov1), pack_sym(cov2)]),
                                   jnp.stack([dl1, dl2]),
