@@ -204,7 +204,7 @@ def test_knot_interpolation_follows_the_fine_grid_and_stays_positive(tank, paper
     zero, zeros = jnp.zeros(6), jnp.zeros((6, 6))
     (knots, m_k, p_k, a_k), ok = jax.jit(_risk._knot_process, static_argnums=(5, 6, 7))(
         tank, vel, dur, zero, zeros, (10, 6), 101, "mean")
-    (m_f, p_f, _), ok_f = jax.jit(_risk._grid_process, static_argnums=(5, 6, 7))(
+    (m_f, p_f, _), ok_f = jax.jit(_risk.grid_process, static_argnums=(5, 6, 7))(
         tank, vel, dur, zero, zeros, (10, 4), 1201, "mean")
     assert int(ok) == int(ok_f) == 0
     times = jnp.linspace(0.0, float(jnp.sum(dur)), 1201)

@@ -107,6 +107,53 @@ def test_an_infeasible_start_is_restored_before_it_is_tuned(tank, paper):
 
 
 @pytest.mark.slow
+def test_the_programs_jacobian_by_either_mode_and_by_central_differences(tank, paper,
+                                                                       monkeypatch):
+    """The tuner's program differentiates the risk by forward mode through the moments for
+    one row and by reverse mode for a batch: both Jacobians of the constraints agree with
+    each other and with central differences of the constraints' values, near the README
+    scenario's start (P_pass 0.86: the risk's gradient is far from zero). Its durations
+    are moved off 10 s: with 10, 10, 10 and 151 even times two times fall on the
+    maneuvers' ends, where the trapezoid rule's value has a kink in the durations (the
+    integrand's slope changes there) and the derivative is one-sided (checked: 1.3·10⁻⁴
+    from central differences on the first duration's, 20x on the others')."""
+    from uncertainty_jax import _tune
+
+    calls = []
+    original = _tune._evaluate
+
+    def spy(*args, **kwargs):
+        calls.append((args, kwargs))
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(_tune, "_evaluate", spy)
+    start = uj.Plan(paper.velocities, np.array([10.03, 9.97, 10.01]))
+    uj.tune_plan(tank, start, [WALL], GOAL, 0.2, 0.95, steps=1)
+    (z,), kw = calls[0]
+    z = np.asarray(z)
+    assert z.shape[0] == 1
+
+    def run(zz, method):
+        monkeypatch.setattr(_tune, "GRADIENT_METHOD", method)
+        rows = zz.shape[0]
+        batch = {**kw, "sway": np.repeat(kw["sway"], rows, 0), "t0": np.repeat(kw["t0"], rows)}
+        return [np.asarray(v) for v in original(zz, **batch)]
+
+    fwd = run(z, None)  # one row: forward mode
+    rev = run(np.repeat(z, 2, 0), None)  # two rows: reverse mode
+    c, jac = fwd[2][0], fwd[3][0]
+    assert np.all(np.isfinite(c)) and np.all(np.isfinite(jac))
+    np.testing.assert_allclose(rev[3][1], jac, rtol=1e-9, atol=1e-9 * np.abs(jac).max())
+    np.testing.assert_allclose(rev[2][1], c, rtol=1e-12)
+    eps = 1e-5
+    steps = np.eye(z.shape[1]) * eps
+    plus = run(z + steps, "reverse")[2]
+    minus = run(z - steps, "reverse")[2]
+    numeric = ((plus - minus) / (2 * eps)).T
+    np.testing.assert_allclose(jac, numeric, rtol=1e-4, atol=1e-6 * np.abs(jac).max())
+
+
+@pytest.mark.slow
 def test_many_starts_in_one_call_and_an_infeasible_goal(tank, paper):
     vel = np.asarray(paper.velocities)
     starts = uj.Plan(np.stack([vel, vel * np.array([1.1, 1.0, 0.9])]),

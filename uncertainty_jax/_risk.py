@@ -57,7 +57,7 @@ def _grid_inputs(velocities, durations, num_times):
 _BLOCK = 64  # plans per block of the forward pass (see _pass_rows)
 
 
-def _grid_process(vehicle, velocities, durations, mean0, cov0, squarings, num_times,
+def grid_process(vehicle, velocities, durations, mean0, cov0, squarings, num_times,
                   linearization):
     """One plan's Gaussian position process on the even risk grid: ``((m (K, 4), p (K, 4,
     4), weights (K,)), result ())`` (:func:`._crossings.position_moments` of the
@@ -118,7 +118,7 @@ def _knot_process(vehicle, velocities, durations, mean0, cov0, squarings, num_st
 def _process(placement):
     """The plan's part of the pipeline: the position process on the grid (uniform) or
     at the knots (adaptive)."""
-    return _grid_process if placement == "uniform" else _knot_process
+    return grid_process if placement == "uniform" else _knot_process
 
 
 def _estimate(parts, obstacles, placement, num_times, estimator, log_failure):
@@ -142,40 +142,58 @@ def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings,
     return jnp.where(result == RESULTS.successful, risk, jnp.nan)
 
 
-def _pass_one_split_gradient(args, live, squarings, num_times, estimator, log_failure,
-                             linearization, placement, num_steps):
-    """One plan's risk and its gradient over the ``live`` leaves of ``args`` (as
-    :func:`._forward.value_and_gradient`), split at the position process: forward mode
-    through the moments (few inputs, a long scan), reverse mode through the node
+def split_value_and_gradient(process, primals, live, obstacles, live_obstacles, *,
+                             num_times, estimator, log_failure, placement):
+    """A plan's risk and its gradient, split at the position process: forward mode
+    through the moments (few inputs, a long scan: one tangent per input beside the
+    primal, :func:`._forward.value_and_jacobian`), reverse mode through the node
     placement and the estimator (many outputs of the moments, few of it: its cost stays
-    that of the forward pass however many edges the obstacles have)."""
-    obstacles = args[5]
-    n_plan = len(jax.tree.leaves(args[:5]))
-    live_plan, live_obs = live[:n_plan], live[n_plan:]
-    size = num_times if placement == "uniform" else num_steps
+    that of the forward pass however many edges the obstacles have).
 
-    def process(*plan_args):
-        parts, result = _process(placement)(*plan_args, squarings, size, linearization)
+    ``process(*primals) -> (parts, result)`` is the plan's part of the pipeline
+    (:func:`_process`, with the plan computed from ``primals`` as the caller likes);
+    ``live`` flags its differentiated leaves of ``primals``, ``live_obstacles`` those of
+    ``obstacles``. Returns ``(risk, gradient)``: NaN risk where ``result`` is not
+    successful, the gradient raveled in leaf order, ``primals``' then ``obstacles'``.
+    """
+    def floated(*args):
+        parts, result = process(*args)
         return parts, result.astype(parts[0].dtype)  # a float, so that jvp carries it
 
-    if any(live_plan):
-        (parts, result), d_parts = value_and_jacobian(process, args[:5], live_plan)
+    if any(live):
+        (parts, result), d_parts = value_and_jacobian(floated, primals, live)
     else:
-        parts, result = process(*args[:5])
+        parts, result = floated(*primals)
     count = len(parts)
     risk, g = value_and_gradient(
         lambda *a: _estimate(a[:count], a[count], placement, num_times, estimator,
                              log_failure),
-        (*parts, obstacles), (True,) * count + live_obs, "reverse")
+        (*parts, obstacles), (True,) * count + tuple(live_obstacles), "reverse")
     sizes = [x.size for x in parts]
     grads = []
-    if any(live_plan):
+    if any(live):
         g_parts = g[:sum(sizes)]
         d_flat = jnp.concatenate([d.reshape(d.shape[0], -1) for d in d_parts[0]], axis=-1)
         grads.append(d_flat @ g_parts)
     grads.append(g[sum(sizes):])
     ok = result == RESULTS.successful
     return jnp.where(ok, risk, jnp.nan), jnp.concatenate(grads)
+
+
+def _pass_one_split_gradient(args, live, squarings, num_times, estimator, log_failure,
+                             linearization, placement, num_steps):
+    """One plan's risk and its gradient over the ``live`` leaves of ``args`` (as
+    :func:`._forward.value_and_gradient`), by :func:`split_value_and_gradient`."""
+    n_plan = len(jax.tree.leaves(args[:5]))
+    size = num_times if placement == "uniform" else num_steps
+
+    def process(*plan_args):
+        return _process(placement)(*plan_args, squarings, size, linearization)
+
+    return split_value_and_gradient(process, args[:5], live[:n_plan], args[5],
+                                    live[n_plan:], num_times=num_times,
+                                    estimator=estimator, log_failure=log_failure,
+                                    placement=placement)
 
 
 def _pass_vmapped(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_batched,

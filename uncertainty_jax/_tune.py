@@ -15,8 +15,10 @@ The problem, in the box-normalised variables ``z = (x − lo)/(hi − lo) ∈ [0
 constraint is flat), the end pose the exact reference's. The logit is ``log(1 − P_pass)``
 near ``P_pass = 1`` and ``−log P_pass`` near 0, where ``log(1 − P_pass)`` is flat: a
 start whose mean path runs through an obstacle is still steered out. The constraints
-and their Jacobians come from one jitted program (reverse mode through the risk, forward mode through the
-closed-form end pose), vmapped over the starts; scipy's SLSQP (Kraft's sequential least
+and their Jacobians come from one jitted program, vmapped over the starts: the risk's
+gradient by forward mode through the moments and reverse mode through the estimator for
+a single start (a smaller program, so a shorter first call), by reverse mode for a
+batch; forward mode through the closed-form end pose; scipy's SLSQP (Kraft's sequential least
 squares QP) solves the problem on the host from each start, on the objective scaled by
 ``OBJECTIVE_SCALE`` (its Hessian estimate starts at I, so that its first step spans a
 tenth of the box, not all of it). An infeasible start is first restored: L-BFGS-B on
@@ -50,7 +52,8 @@ from . import _checks
 from ._batching import host_squarings, progress_bar, vmap_rows
 from ._obstacles import cast_obstacles, check_obstacles
 from ._plan import Plan, arc, compose, start_poses
-from ._risk import pass_batched
+from ._risk import (FORWARD_MAX_PLANS, grid_process, pass_batched,
+                    split_value_and_gradient)
 from ._dynamics import dtype_of
 from ._model import check_vehicle
 from ._jit import jit
@@ -93,6 +96,9 @@ LOGIT_FLOOR = 1e-12
 #: SLSQP's linearisation of a constraint satisfied by thousands of nats still blocked its
 #: steps (an Otter tune stopped at 16.8 s after 50 iterations, the optimum 9.75 s).
 FAILURE_FLOOR = -50.0
+#: The risk's gradient in the tuner's program: None (forward mode through the moments
+#: for one row, reverse mode for a batch), or "forward" / "reverse" for every program.
+GRADIENT_METHOD = None
 
 
 def _prune_schedule(count):
@@ -119,25 +125,37 @@ def _evaluate(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, logit_allo
               heading_scale, *, squarings, num_times, has_heading):
     """:func:`_evaluate_one` over the starts: ``z`` (B, 3M), ``sway`` (B, M), ``t0`` (B,);
     every output gains the leading axis B (one row without the batching interpreter,
-    :func:`._batching.vmap_rows`)."""
+    :func:`._batching.vmap_rows`). The risk's gradient: forward mode through the moments
+    for one row, reverse mode for more (as :func:`pass_probability`'s derivative rule,
+    ``_risk.FORWARD_MAX_PLANS``)."""
+    forward = z.shape[0] <= FORWARD_MAX_PLANS if GRADIENT_METHOD is None \
+        else GRADIENT_METHOD == "forward"
     return vmap_rows(lambda zz, ss, tt: _evaluate_one(
         zz, vehicle, obstacles, goal, heading, lo, hi, ss, tt, logit_allowed, tol2,
         heading_scale, squarings=squarings, num_times=num_times,
-        has_heading=has_heading))(z, sway, t0)
+        has_heading=has_heading, forward=forward))(z, sway, t0)
 
 
 def _evaluate_one(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, logit_allowed,
-                  tol2, heading_scale, *, squarings, num_times, has_heading):
+                  tol2, heading_scale, *, squarings, num_times, has_heading, forward):
     """``(objective, its gradient, constraints (C,), their Jacobian (C, 3M), log_fail,
-    end pose (3,))``."""
+    end pose (3,))``. ``forward``: the risk's gradient by forward mode through the
+    moments (``_risk.split_value_and_gradient``: a smaller program to trace and compile,
+    0.6–0.7× the first call, at about 1.2× the time per evaluation), else by reverse
+    mode."""
     dtype = z.dtype
+    zeros = jnp.zeros(6, dtype), jnp.zeros((6, 6), dtype)
 
     def log_fail(zz):
         vel, dur = _unpack(zz, lo, hi, sway)
-        out = pass_batched(vehicle, vel, dur, jnp.zeros(6, dtype), jnp.zeros((6, 6), dtype),
-                           obstacles, squarings=squarings, batch=(), dtype=jnp.dtype(dtype),
-                           num_times=num_times, estimator="rice", log_failure=True)
+        out = pass_batched(vehicle, vel, dur, *zeros, obstacles, squarings=squarings,
+                           batch=(), dtype=jnp.dtype(dtype), num_times=num_times,
+                           estimator="rice", log_failure=True)
         return out
+
+    def process(zz):
+        return grid_process(vehicle, *_unpack(zz, lo, hi, sway), *zeros, squarings,
+                            num_times, "mean")
 
     def geometry(zz):
         vel, dur = _unpack(zz, lo, hi, sway)
@@ -148,7 +166,12 @@ def _evaluate_one(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, logit_
             rows.append((1.0 - jnp.cos(end[2] - heading)) / heading_scale - 1.0)
         return jnp.stack(rows)
 
-    lf, g_lf = jax.value_and_grad(log_fail)(z)
+    if forward:
+        lf, g_lf = split_value_and_gradient(
+            process, (z,), (True,), obstacles, (False,) * len(jax.tree.leaves(obstacles)),
+            num_times=num_times, estimator="rice", log_failure=True, placement="uniform")
+    else:
+        lf, g_lf = jax.value_and_grad(log_fail)(z)
     # A plan whose moments are invalid (NaN) counts as failing for sure, with no gradient:
     # the optimiser is steered back by the other iterates, never handed a NaN.
     bad = ~jnp.isfinite(lf)
