@@ -52,10 +52,14 @@ def main(argv=None):
     parser.add_argument("--only-chunked", action="store_true",
                         help="run only the chunked path (so that peak RSS is its own)")
     parser.add_argument("--library-risk-only", action="store_true",
-                        help="run only the library-risk rows (writes "
-                             "results/planner_library_risk.json)")
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "planner.json"))
+                        help="run only the library-risk rows")
+    parser.add_argument("--out", default=None,
+                        help="output JSON (default results/planner.json, or "
+                             "results/planner_library_risk.json with --library-risk-only)")
     args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = os.path.join(HERE, "results", "planner_library_risk.json"
+                                if args.library_risk_only else "planner.json")
     trims, risk_n, chunked_n = (5, 64, 300) if args.quick else (20, args.risk, args.chunked)
 
     import jax
@@ -74,8 +78,7 @@ def main(argv=None):
     library = uj.ManeuverLibrary(vehicle, vel[:, 0], dur[:, 0])
     if args.library_risk_only:
         rows = library_risk(uj, jax, vehicle, obstacles, library, args.quick)
-        path = os.path.join(HERE, "results", "planner_library_risk.json")
-        return write_json(path, {"environment": environment(np.float64),
+        return write_json(args.out, {"environment": environment(np.float64),
                                  "library_risk": rows})
     seqs = jnp.asarray(library.enumerate(3))
     plans = library.plan(seqs)
