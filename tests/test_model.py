@@ -362,9 +362,11 @@ def test_every_public_function_takes_a_model():
 def test_otter_turn_against_nonlinear_monte_carlo(scheduled=False):
     """The issue's target: on a turn at the Otter's cruise speed, the sigma-point
     propagation's cross-track std within 3 % of 2·10⁴ nonlinear paths at all times and its
-    mean within 5 mm; the Jacobian at the mean alone is up to ~10 % off (the quadratic
-    drag). P_pass of a wall alongside the turn within 0.01 + 2σ of the paths' count. (The
-    gain-table Otter against its own paths: ``test_vehicle_models_benchmark_quick``.)"""
+    mean within 5 mm; and so, since the third-moment closure, is the default (the
+    Jacobian at the mean, with the drift's curvature: the quadratic drag's damping by the
+    spread, which the Jacobian alone missed by ~10 %). P_pass of a wall alongside the
+    turn within 0.01 + 2σ of the paths' count. (The gain-table Otter against its own
+    paths: ``test_vehicle_models_benchmark_quick``.)"""
     model = uj.otter(scheduled=scheduled)
     times = np.linspace(0.0, 50.0, 501)
     n = 20_000
@@ -375,7 +377,8 @@ def test_otter_turn_against_nonlinear_monte_carlo(scheduled=False):
     assert np.max(np.abs(rel)) < 0.03, np.max(np.abs(rel))
     assert np.max(np.abs(sig.mean[:, 4] - mean[:, 4])) < 5e-3
     at_mean = uj.propagate(model, TURN, times, linearization="mean")
-    assert np.max(np.abs(np.sqrt(at_mean.cov[1:, 4, 4] / cov[1:, 4, 4]) - 1)) > 0.05
+    assert np.max(np.abs(np.sqrt(at_mean.cov[1:, 4, 4] / cov[1:, 4, 4]) - 1)) < 0.03
+    assert np.max(np.abs(at_mean.mean[:, 4] - mean[:, 4])) < 5e-3
     # The reference's turn centre is (0 + 20·1.5, 10); the path swings outward (−y side).
     wall = uj.Segment([30.0, -0.05], [45.0, -0.05])
     p = float(uj.pass_probability(model, TURN, [wall], linearization="sigma"))

@@ -120,36 +120,36 @@ def test_the_programs_jacobian_by_either_mode_and_by_central_differences(tank, p
     from uncertainty_jax import _tune
 
     calls = []
-    original = _tune._evaluate
+    original = _tune._single_start_programs
 
-    def spy(*args, **kwargs):
-        calls.append((args, kwargs))
-        return original(*args, **kwargs)
+    def spy(key, z, consts, static, sway, t0):
+        calls.append((z, consts, static, sway, t0))
+        return original(key, z, consts, static, sway, t0)
 
-    monkeypatch.setattr(_tune, "_evaluate", spy)
+    monkeypatch.setattr(_tune, "_single_start_programs", spy)
     start = uj.Plan(paper.velocities, np.array([10.03, 9.97, 10.01]))
     uj.tune_plan(tank, start, [WALL], GOAL, 0.2, 0.95, steps=1)
-    (z,), kw = calls[0]
-    z = np.asarray(z)
+    z, consts, static, sway, t0 = calls[0]
     assert z.shape[0] == 1
+    programs = original(("test",), z, consts, static, sway, t0)
 
-    def run(zz, method):
-        monkeypatch.setattr(_tune, "GRADIENT_METHOD", method)
+    def forward(zz):  # the single start's two programs: forward mode through the moments
+        return [np.asarray(v) for v in _tune._run_single(programs, zz, consts, sway, t0)]
+
+    def reverse(zz):  # the batch's program, every row the same start: reverse mode
         rows = zz.shape[0]
-        batch = {**kw, "sway": np.repeat(kw["sway"], rows, 0), "t0": np.repeat(kw["t0"], rows)}
-        return [np.asarray(v) for v in original(zz, **batch)]
+        return [np.asarray(v) for v in _tune._evaluate(
+            zz, sway=np.repeat(sway, rows, 0), t0=np.repeat(t0, rows), **consts, **static)]
 
-    fwd = run(z, None)  # one row: forward mode
-    rev = run(np.repeat(z, 2, 0), None)  # two rows: reverse mode
+    fwd = forward(z)
+    rev = reverse(np.repeat(z, 2, 0))
     c, jac = fwd[2][0], fwd[3][0]
     assert np.all(np.isfinite(c)) and np.all(np.isfinite(jac))
     np.testing.assert_allclose(rev[3][1], jac, rtol=1e-9, atol=1e-9 * np.abs(jac).max())
     np.testing.assert_allclose(rev[2][1], c, rtol=1e-12)
     eps = 1e-5
     steps = np.eye(z.shape[1]) * eps
-    plus = run(z + steps, "reverse")[2]
-    minus = run(z - steps, "reverse")[2]
-    numeric = ((plus - minus) / (2 * eps)).T
+    numeric = ((reverse(z + steps)[2] - reverse(z - steps)[2]) / (2 * eps)).T
     np.testing.assert_allclose(jac, numeric, rtol=1e-4, atol=1e-6 * np.abs(jac).max())
 
 

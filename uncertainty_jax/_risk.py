@@ -155,15 +155,34 @@ def split_value_and_gradient(process, primals, live, obstacles, live_obstacles, 
     ``live`` flags its differentiated leaves of ``primals``, ``live_obstacles`` those of
     ``obstacles``. Returns ``(risk, gradient)``: NaN risk where ``result`` is not
     successful, the gradient raveled in leaf order, ``primals``' then ``obstacles'``.
+    The two halves are :func:`split_tangents` and :func:`split_finish` (which can be
+    compiled as two programs).
     """
+    return split_finish(split_tangents(process, primals, live), obstacles, live_obstacles,
+                        num_times=num_times, estimator=estimator, log_failure=log_failure,
+                        placement=placement)
+
+
+def split_tangents(process, primals, live):
+    """The forward half of :func:`split_value_and_gradient`: ``(parts, result, d_parts)``,
+    the position process, its result code (a float) and the parts' Jacobians (one row
+    per differentiated input; None where nothing is)."""
     def floated(*args):
         parts, result = process(*args)
         return parts, result.astype(parts[0].dtype)  # a float, so that jvp carries it
 
     if any(live):
-        (parts, result), d_parts = value_and_jacobian(floated, primals, live)
-    else:
-        parts, result = floated(*primals)
+        (parts, result), (d_parts, _) = value_and_jacobian(floated, primals, live)
+        return parts, result, d_parts
+    parts, result = floated(*primals)
+    return parts, result, None
+
+
+def split_finish(tangents, obstacles, live_obstacles, *, num_times, estimator,
+                 log_failure, placement):
+    """The reverse half of :func:`split_value_and_gradient`, from :func:`split_tangents`'
+    output: ``(risk, gradient)``."""
+    parts, result, d_parts = tangents
     count = len(parts)
     risk, g = value_and_gradient(
         lambda *a: _estimate(a[:count], a[count], placement, num_times, estimator,
@@ -171,9 +190,9 @@ def split_value_and_gradient(process, primals, live, obstacles, live_obstacles, 
         (*parts, obstacles), (True,) * count + tuple(live_obstacles), "reverse")
     sizes = [x.size for x in parts]
     grads = []
-    if any(live):
+    if d_parts is not None:
         g_parts = g[:sum(sizes)]
-        d_flat = jnp.concatenate([d.reshape(d.shape[0], -1) for d in d_parts[0]], axis=-1)
+        d_flat = jnp.concatenate([d.reshape(d.shape[0], -1) for d in d_parts], axis=-1)
         grads.append(d_flat @ g_parts)
     grads.append(g[sum(sizes):])
     ok = result == RESULTS.successful

@@ -15,10 +15,11 @@ The problem, in the box-normalised variables ``z = (x − lo)/(hi − lo) ∈ [0
 constraint is flat), the end pose the exact reference's. The logit is ``log(1 − P_pass)``
 near ``P_pass = 1`` and ``−log P_pass`` near 0, where ``log(1 − P_pass)`` is flat: a
 start whose mean path runs through an obstacle is still steered out. The constraints
-and their Jacobians come from one jitted program, vmapped over the starts: the risk's
-gradient by forward mode through the moments and reverse mode through the estimator for
-a single start (a smaller program, so a shorter first call), by reverse mode for a
-batch; forward mode through the closed-form end pose; scipy's SLSQP (Kraft's sequential least
+and their Jacobians come from jitted programs: for a batch, one program vmapped over
+the starts, the risk's gradient by reverse mode (:func:`_evaluate`); for a single
+start, forward mode through the moments and reverse mode through the estimator, as two
+programs that XLA compiles side by side (:func:`_tangents`, :func:`_finish`: a shorter
+first call); forward mode through the closed-form end pose; scipy's SLSQP (Kraft's sequential least
 squares QP) solves the problem on the host from each start, on the objective scaled by
 ``OBJECTIVE_SCALE`` (its Hessian estimate starts at I, so that its first step spans a
 tenth of the box, not all of it). An infeasible start is first restored: L-BFGS-B on
@@ -52,8 +53,7 @@ from . import _checks
 from ._batching import host_squarings, progress_bar, vmap_rows
 from ._obstacles import cast_obstacles, check_obstacles
 from ._plan import Plan, arc, compose, start_poses
-from ._risk import (FORWARD_MAX_PLANS, grid_process, pass_batched,
-                    split_value_and_gradient)
+from ._risk import grid_process, pass_batched, split_finish, split_tangents
 from ._dynamics import dtype_of
 from ._model import check_vehicle
 from ._jit import jit
@@ -96,9 +96,11 @@ LOGIT_FLOOR = 1e-12
 #: SLSQP's linearisation of a constraint satisfied by thousands of nats still blocked its
 #: steps (an Otter tune stopped at 16.8 s after 50 iterations, the optimum 9.75 s).
 FAILURE_FLOOR = -50.0
-#: The risk's gradient in the tuner's program: None (forward mode through the moments
-#: for one row, reverse mode for a batch), or "forward" / "reverse" for every program.
-GRADIENT_METHOD = None
+#: A single start's risk gradient: ``"forward"`` (forward mode through the moments,
+#: reverse through the estimator, in two programs: :func:`_tangents`, :func:`_finish`)
+#: or ``"reverse"`` (the batch's program, :func:`_evaluate`, with one row). Batches are
+#: always in reverse mode.
+SINGLE_START_GRADIENT = "forward"
 
 
 def _prune_schedule(count):
@@ -120,42 +122,104 @@ def _unpack(z, lo, hi, sway):
     return jnp.stack([x[:, 0], sway, x[:, 1]], -1), x[:, 2]
 
 
+def _zeros(dtype):
+    return jnp.zeros(6, dtype), jnp.zeros((6, 6), dtype)
+
+
+def _log_fail(z, vehicle, obstacles, lo, hi, sway, squarings, num_times):
+    """log(1 − P_pass) of one row's plan (the even grid of ``num_times``)."""
+    vel, dur = _unpack(z, lo, hi, sway)
+    return pass_batched(vehicle, vel, dur, *_zeros(z.dtype), obstacles, squarings=squarings,
+                        batch=(), dtype=jnp.dtype(z.dtype), num_times=num_times,
+                        estimator="rice", log_failure=True)
+
+
 @functools.partial(jit, static_argnames=("squarings", "num_times", "has_heading"))
 def _evaluate(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, logit_allowed, tol2,
               heading_scale, *, squarings, num_times, has_heading):
-    """:func:`_evaluate_one` over the starts: ``z`` (B, 3M), ``sway`` (B, M), ``t0`` (B,);
-    every output gains the leading axis B (one row without the batching interpreter,
-    :func:`._batching.vmap_rows`). The risk's gradient: forward mode through the moments
-    for one row, reverse mode for more (as :func:`pass_probability`'s derivative rule,
-    ``_risk.FORWARD_MAX_PLANS``)."""
-    forward = z.shape[0] <= FORWARD_MAX_PLANS if GRADIENT_METHOD is None \
-        else GRADIENT_METHOD == "forward"
-    return vmap_rows(lambda zz, ss, tt: _evaluate_one(
-        zz, vehicle, obstacles, goal, heading, lo, hi, ss, tt, logit_allowed, tol2,
-        heading_scale, squarings=squarings, num_times=num_times,
-        has_heading=has_heading, forward=forward))(z, sway, t0)
+    """:func:`_evaluate_one` over the starts, the risk's gradient by reverse mode: ``z``
+    (B, 3M), ``sway`` (B, M), ``t0`` (B,); every output gains the leading axis B (one
+    row without the batching interpreter, :func:`._batching.vmap_rows`). The program of
+    a batch (:func:`_tangents` and :func:`_finish` are a single start's)."""
+    def one(zz, ss, tt):
+        risk = jax.value_and_grad(_log_fail)(zz, vehicle, obstacles, lo, hi, ss, squarings,
+                                             num_times)
+        return _evaluate_one(zz, risk, goal, heading, lo, hi, ss, tt, logit_allowed, tol2,
+                             heading_scale, has_heading=has_heading)
+
+    return vmap_rows(one)(z, sway, t0)
 
 
-def _evaluate_one(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, logit_allowed,
-                  tol2, heading_scale, *, squarings, num_times, has_heading, forward):
+@functools.partial(jit, static_argnames=("squarings", "num_times"))
+def _tangents(z, vehicle, lo, hi, sway, *, squarings, num_times):
+    """A single start's first program: its position process on the even grid and the
+    process's Jacobian in ``z``, by forward mode (``_risk.split_tangents``); ``z`` (1, 3M),
+    ``sway`` (1, M), every output with the leading axis 1."""
+    def one(zz, ss):
+        def process(x):
+            return grid_process(vehicle, *_unpack(x, lo, hi, ss), *_zeros(x.dtype),
+                                squarings, num_times, "mean")
+
+        return split_tangents(process, (zz,), (True,))
+
+    return vmap_rows(one)(z, sway)
+
+
+@functools.partial(jit, static_argnames=("num_times", "has_heading"))
+def _finish(z, tangents, obstacles, goal, heading, lo, hi, sway, t0, logit_allowed, tol2,
+            heading_scale, *, num_times, has_heading):
+    """A single start's second program: from :func:`_tangents`' output, the estimator's
+    value and gradient by reverse mode (``_risk.split_finish``), then
+    :func:`_evaluate_one`. Two programs, not one, so that XLA compiles them side by side
+    (:func:`_single_start_programs`)."""
+    live = (False,) * len(jax.tree.leaves(obstacles))
+
+    def one(zz, tg, ss, tt):
+        risk = split_finish(tg, obstacles, live, num_times=num_times, estimator="rice",
+                            log_failure=True, placement="uniform")
+        return _evaluate_one(zz, risk, goal, heading, lo, hi, ss, tt, logit_allowed, tol2,
+                             heading_scale, has_heading=has_heading)
+
+    return vmap_rows(one)(z, tangents, sway, t0)
+
+
+#: Compiled single-start programs, ``(tangents, finish)``, by :func:`_shape_key`.
+_SINGLE_START = {}
+
+
+def _single_start_programs(key, z, consts, static, sway, t0):
+    """The compiled ``(tangents, finish)`` programs of a single start for the shapes of
+    ``key``: on first use both are traced and lowered, then compiled at once on two
+    threads (XLA compiles each mostly on one core: the README tune's first call took
+    13.8–16.4 s as one program of both halves, 11.4–15.1 s so; ``benchmarks/README.md``)."""
+    if key not in _SINGLE_START:
+        c = consts
+        first = _tangents.lower(z, c["vehicle"], c["lo"], c["hi"], sway,
+                                squarings=static["squarings"], num_times=static["num_times"])
+        second = _finish.lower(z, first.out_info, c["obstacles"], c["goal"], c["heading"],
+                               c["lo"], c["hi"], sway, t0, c["logit_allowed"], c["tol2"],
+                               c["heading_scale"], num_times=static["num_times"],
+                               has_heading=static["has_heading"])
+        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="tune-compile") as pool:
+            _SINGLE_START[key] = tuple(pool.map(lambda lowered: lowered.compile(),
+                                                (first, second)))
+    return _SINGLE_START[key]
+
+
+def _run_single(programs, z, consts, sway, t0):
+    """One row through the compiled single-start programs: :func:`_evaluate`'s outputs."""
+    tangents, finish = programs
+    c = consts
+    tg = tangents(z, c["vehicle"], c["lo"], c["hi"], sway)
+    return finish(z, tg, c["obstacles"], c["goal"], c["heading"], c["lo"], c["hi"], sway,
+                  t0, c["logit_allowed"], c["tol2"], c["heading_scale"])
+
+
+def _evaluate_one(z, risk, goal, heading, lo, hi, sway, t0, logit_allowed, tol2,
+                  heading_scale, *, has_heading):
     """``(objective, its gradient, constraints (C,), their Jacobian (C, 3M), log_fail,
-    end pose (3,))``. ``forward``: the risk's gradient by forward mode through the
-    moments (``_risk.split_value_and_gradient``: a smaller program to trace and compile,
-    0.6–0.7× the first call, at about 1.2× the time per evaluation), else by reverse
-    mode."""
-    dtype = z.dtype
-    zeros = jnp.zeros(6, dtype), jnp.zeros((6, 6), dtype)
-
-    def log_fail(zz):
-        vel, dur = _unpack(zz, lo, hi, sway)
-        out = pass_batched(vehicle, vel, dur, *zeros, obstacles, squarings=squarings,
-                           batch=(), dtype=jnp.dtype(dtype), num_times=num_times,
-                           estimator="rice", log_failure=True)
-        return out
-
-    def process(zz):
-        return grid_process(vehicle, *_unpack(zz, lo, hi, sway), *zeros, squarings,
-                            num_times, "mean")
+    end pose (3,))`` of one row, from ``risk = (log(1 − P_pass), its gradient in z)``."""
+    lf, g_lf = risk
 
     def geometry(zz):
         vel, dur = _unpack(zz, lo, hi, sway)
@@ -166,12 +230,6 @@ def _evaluate_one(z, vehicle, obstacles, goal, heading, lo, hi, sway, t0, logit_
             rows.append((1.0 - jnp.cos(end[2] - heading)) / heading_scale - 1.0)
         return jnp.stack(rows)
 
-    if forward:
-        lf, g_lf = split_value_and_gradient(
-            process, (z,), (True,), obstacles, (False,) * len(jax.tree.leaves(obstacles)),
-            num_times=num_times, estimator="rice", log_failure=True, placement="uniform")
-    else:
-        lf, g_lf = jax.value_and_grad(log_fail)(z)
     # A plan whose moments are invalid (NaN) counts as failing for sure, with no gradient:
     # the optimiser is steered back by the other iterates, never handed a NaN.
     bad = ~jnp.isfinite(lf)
@@ -354,8 +412,13 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     rows = min(MAX_ROWS, 1 << (count - 1).bit_length())
 
     def run_program(z, idx):
-        out = _evaluate(as_dtype(z), sway=as_dtype(sway[idx]), t0=as_dtype(t0[idx]),
-                        **consts, **static)
+        if idx.shape[0] == 1 and SINGLE_START_GRADIENT == "forward":
+            zz, ss, tt = as_dtype(z), as_dtype(sway[idx]), as_dtype(t0[idx])
+            programs = _single_start_programs(shape_key, zz, consts, static, ss, tt)
+            out = _run_single(programs, zz, consts, ss, tt)
+        else:
+            out = _evaluate(as_dtype(z), sway=as_dtype(sway[idx]), t0=as_dtype(t0[idx]),
+                            **consts, **static)
         return [np.asarray(v, np.float64) for v in out]
 
     compiled = [False]  # the batched program has run (so threads will not compile it)
