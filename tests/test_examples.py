@@ -147,11 +147,13 @@ def test_fidelity_tails_benchmark_quick(tmp_path):
 def test_vehicle_models_benchmark_quick(tmp_path):
     data = _run_quick(tmp_path, "vehicle_models")
     rows = data["fidelity"]["default noise"]["linearizations"]
-    # Even at 2000 paths the sigma-point propagation is the closest to the nonlinear
-    # paths, and the paper's linearisation about the reference the farthest.
-    errs = [rows[k]["std_rel_error_max"] for k in ("sigma", "mean", "reference")]
-    assert errs == sorted(errs) and errs[0] < 0.06
-    assert rows["sigma"]["mean_error_max_m"] < 0.005 < rows["reference"]["mean_error_max_m"]
+    # Even at 2000 paths the default (about the mean, with the third-moment closure) and
+    # the sigma-point propagation are close to the nonlinear paths (within 2.2 % and
+    # 2.5 % at 2·10⁴), and the paper's linearisation about the reference the farthest.
+    errs = {k: rows[k]["std_rel_error_max"] for k in ("sigma", "mean", "reference")}
+    assert max(errs["sigma"], errs["mean"]) < 0.06 < errs["reference"]
+    for k in ("sigma", "mean"):
+        assert rows[k]["mean_error_max_m"] < 0.005 < rows["reference"]["mean_error_max_m"]
     assert set(data["cost"]) == {"tank", "otter_linearised", "otter_fixed", "otter_scheduled",
                                  "otter_table"}
     # The gain-table Otter's std against 2000 paths of its own interpolated controller
