@@ -381,7 +381,10 @@ def test_otter_turn_against_nonlinear_monte_carlo(scheduled=False):
     assert np.max(np.abs(at_mean.mean[:, 4] - mean[:, 4])) < 5e-3
     # The reference's turn centre is (0 + 20·1.5, 10); the path swings outward (−y side).
     wall = uj.Segment([30.0, -0.05], [45.0, -0.05])
-    p = float(uj.pass_probability(model, TURN, [wall], linearization="sigma"))
+    # 501 knots: at the default 101 (0.5 s apart on this 50 s plan, ‖A₀‖₁h ≈ 10) the
+    # stepped moments are 3.5 % off and P_pass 0.014 optimistic (benchmarks/README.md).
+    p = float(uj.pass_probability(model, TURN, [wall], linearization="sigma",
+                                  num_steps=501))
     frac = float(samples.pass_fraction([wall]))
     se = np.sqrt(frac * (1 - frac) / n)
     assert 0.05 < frac < 0.95

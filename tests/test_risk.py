@@ -225,31 +225,6 @@ def test_knot_interpolation_follows_the_fine_grid_and_stays_positive(tank, paper
     assert np.all(eig[:, 0] >= -1e-12 * eig[:, -1])
 
 
-def test_default_knots_follow_the_closed_loops_speed(tank, paper):
-    """The moments' knots: 101 for the towing tank's plans (up to 40 s), more for a fast
-    closed loop over a long plan (the Otter's 50 s turn: ‖A₀‖₁ h <= 2.5, in blocks of
-    100), one number per batch (its longest plan), 101 under jit; and the default is
-    that number."""
-    from uncertainty_jax import _batching, _nodes
-
-    assert _nodes.default_steps(tank, paper) == 101
-    long = uj.Plan(paper.velocities, paper.durations * 1.5)  # 45 s
-    need = _batching.closed_loop_bound(tank, long.velocities) * 45.0 / _nodes.MAX_STEP_NORM
-    assert need > 100 and _nodes.default_steps(tank, long) == 201
-    both = uj.Plan(jnp.stack([paper.velocities] * 2), jnp.stack([paper.durations,
-                                                                   long.durations]))
-    assert _nodes.default_steps(tank, both) == 201
-    otter = uj.otter()
-    turn = uj.Plan(jnp.array([[1.5, 0, 0], [1.5, 0, 0.15], [1.5, 0, 0]]),
-                   jnp.array([20.0, 10.0, 20.0]))
-    assert _nodes.default_steps(otter, turn) == 501
-    assert jax.jit(lambda d: jnp.asarray(_nodes.default_steps(tank, uj.Plan(
-        paper.velocities, d))))(long.durations) == 101
-    wall = [uj.Segment([4.48, 0.0], [4.48, 2.5])]
-    np.testing.assert_array_equal(uj.pass_probability(tank, long, wall),
-                                  uj.pass_probability(tank, long, wall, num_steps=201))
-
-
 def test_nodes_gather_where_the_mean_path_meets_the_obstacle(tank, paper):
     from uncertainty_jax import _nodes, _risk
     from uncertainty_jax._estimators import group_obstacles

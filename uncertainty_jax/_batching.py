@@ -60,22 +60,16 @@ def vmap_rows(fn, in_axes=0):
     return call
 
 
-def closed_loop_bound(vehicle, velocities, feedback=None) -> float:
-    """Host bound on ``‖A₀‖₁`` over the maneuvers of ``velocities``: the largest column
-    sum of the feedback rows + that of ``[I₃, S_νᵀ]`` (29). ``feedback``: the vehicle's
-    ``feedback_bound(velocities)``, where the caller already has it."""
-    vel = np.abs(np.asarray(velocities, np.float64))
-    speed = np.max(vel.sum(-1), initial=0.0)
-    if feedback is None:
-        feedback = vehicle.feedback_bound(velocities)
-    return float(feedback + max(1.0, speed))
-
-
 def host_squarings(vehicle, velocities, durations, times, feedback=None):
     """Doublings needed for the whole-maneuver and the between-times operators, from a
     bound on ``‖A₀‖₁`` and the longest maneuver and gap between times. ``feedback``: the
     vehicle's ``feedback_bound(velocities)``, where the caller already has it."""
-    bound = closed_loop_bound(vehicle, velocities, feedback)
+    # ‖A₀‖₁ <= largest column sum of the feedback rows + that of [I₃, S_νᵀ] (29).
+    vel = np.abs(np.asarray(velocities, np.float64))
+    speed = np.max(vel.sum(-1), initial=0.0)
+    if feedback is None:
+        feedback = vehicle.feedback_bound(velocities)
+    bound = feedback + max(1.0, speed)
     dur = np.asarray(durations, np.float64)
     longest = float(np.max(dur, initial=0.0))
     ts = np.sort(np.asarray(times, np.float64), axis=-1)

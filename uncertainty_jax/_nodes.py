@@ -64,16 +64,6 @@ PLACEMENTS = ("adaptive", "uniform")
 #: Default numbers of nodes per placement, and of knots (adaptive).
 DEFAULT_NODES = {"adaptive": 121, "uniform": 301}
 DEFAULT_STEPS = 101
-#: The default knots are at least DEFAULT_STEPS, and more where the closed loop is fast
-#: for that spacing: at most MAX_STEP_NORM of ``‖A₀‖₁ h`` (the bound of
-#: :func:`._batching.host_squarings`, ``h`` the knots' spacing), rounded up to a
-#: multiple of STEP_BLOCK (plus one), so that plans of similar length share a program.
-#: The towing tank's plans up to 40 s stay at 101 (the fidelity benchmark's, 22–30 s:
-#: ``‖A₀‖₁ h`` 0.7–1.9); the Otter's 50 s turn had 10.2 at 101 knots, its P_pass 0.014
-#: above its nonlinear Monte Carlo (its cross-track std 3.5 % off at a knot), and 0.0015
-#: below it at 401 knots (2.5).
-MAX_STEP_NORM = 2.5
-STEP_BLOCK = 100
 
 
 def check_placement(placement) -> str:
@@ -98,20 +88,6 @@ def check_instants(placement, num_times, num_steps, defaults=DEFAULT_NODES):
             or num_steps < 3:
         raise ValueError(f"num_steps must be an int >= 3, got {num_steps!r}")
     return num_times, num_steps
-
-
-def default_steps(vehicle, plan):
-    """The default number of knots (:data:`DEFAULT_STEPS`, :data:`MAX_STEP_NORM`) for a
-    batch of concrete plans: one number for all of them, from the longest total
-    duration; :data:`DEFAULT_STEPS` where the values are traced."""
-    from . import _checks
-    from ._batching import closed_loop_bound
-
-    if not _checks.is_concrete(*jax.tree.leaves(vehicle), plan.velocities, plan.durations):
-        return DEFAULT_STEPS
-    total = float(np.max(np.asarray(plan.durations, np.float64).sum(-1), initial=0.0))
-    need = int(np.ceil(closed_loop_bound(vehicle, plan.velocities) * total / MAX_STEP_NORM))
-    return max(DEFAULT_STEPS, -(-need // STEP_BLOCK) * STEP_BLOCK + 1)
 
 
 def _interval(knots, t):

@@ -24,7 +24,7 @@ from ._estimators import ESTIMATORS, check_estimator, group_obstacles
 from ._extended import check_linearization, grid_moments, knot_moments
 from ._forward import live_leaves, value_and_gradient, value_and_jacobian
 from ._moments import RESULTS
-from ._nodes import check_instants, default_steps, nodes_process, secant_slopes
+from ._nodes import check_instants, nodes_process, secant_slopes
 from ._obstacles import cast_obstacles, check_obstacles
 from ._plan import Plan
 from ._propagate import propagate_one
@@ -440,10 +440,10 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
       (adaptive) or 301 (uniform).
     - ``placement``: ``"adaptive"`` or ``"uniform"``, as above. The union bound sums over
       the instants, so its value depends on where they are.
-    - ``num_steps``: adaptive only, the moments' even grid (>= 3). Default: 101, or more
-      where the closed loop is fast for that spacing (``‖A₀‖₁ h <= 2.5``, rounded up to
-      201, 301, ...; the Otter's 50 s turn gets 501), one number for the batch; 101
-      under ``jit``.
+    - ``num_steps``: adaptive only, the moments' even grid (>= 3; default 101). A
+      fast closed loop over a long plan needs more: the Otter's 50 s turn (knots 0.5 s
+      apart, ‖A₀‖₁h ≈ 10) was 0.014 optimistic at 101 and within the Monte Carlo's 2σ at
+      401–501 (``benchmarks/README.md``).
     - ``initial_mean``, ``initial_cov``: as in :func:`propagate`.
     - ``log_failure``: return ``log(1 − P_pass)`` instead, accurate where ``P_pass ≈ 1``
       (use it as a risk objective for tuning).
@@ -464,7 +464,6 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
     check_vehicle(vehicle, "pass_probability")
     if not isinstance(plan, Plan):
         raise TypeError(f"plan must be a uncertainty_jax.Plan, got {type(plan).__name__}")
-    default_knots = num_steps is None
     num_times, num_steps = check_instants(placement, num_times, num_steps)
     obstacles = check_risk_arguments(obstacles, estimator, linearization, num_times,
                                      chunk_size)
@@ -488,8 +487,6 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
         total = np.asarray(plan.durations, np.float64).sum(-1)
         if np.any(total <= 0):
             raise ValueError("every plan needs a positive total duration")
-    if default_knots and placement == "adaptive":
-        num_steps = default_steps(vehicle, plan)
     steps = num_times if placement == "uniform" else num_steps
     squarings = grid_squarings(vehicle, plan, steps) or (DEFAULT_SQUARINGS,
                                                          DEFAULT_SQUARINGS)

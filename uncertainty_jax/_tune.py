@@ -96,11 +96,6 @@ LOGIT_FLOOR = 1e-12
 #: SLSQP's linearisation of a constraint satisfied by thousands of nats still blocked its
 #: steps (an Otter tune stopped at 16.8 s after 50 iterations, the optimum 9.75 s).
 FAILURE_FLOOR = -50.0
-#: A single start's risk gradient: ``"forward"`` (forward mode through the moments,
-#: reverse through the estimator, in two programs: :func:`_tangents`, :func:`_finish`)
-#: or ``"reverse"`` (the batch's program, :func:`_evaluate`, with one row). Batches are
-#: always in reverse mode.
-SINGLE_START_GRADIENT = "forward"
 
 
 def _prune_schedule(count):
@@ -183,27 +178,36 @@ def _finish(z, tangents, obstacles, goal, heading, lo, hi, sway, t0, logit_allow
     return vmap_rows(one)(z, tangents, sway, t0)
 
 
-#: Compiled single-start programs, ``(tangents, finish)``, by :func:`_shape_key`.
+#: Compiled single-start programs, ``(tangents, finish)``, by :func:`_shape_key` (the
+#: shapes whose one-row programs this process has; its lock keeps threads from compiling
+#: one twice).
 _SINGLE_START = {}
+_SINGLE_START_LOCK = threading.Lock()
 
 
 def _single_start_programs(key, z, consts, static, sway, t0):
     """The compiled ``(tangents, finish)`` programs of a single start for the shapes of
     ``key``: on first use both are traced and lowered, then compiled at once on two
-    threads (XLA compiles each mostly on one core: the README tune's first call took
-    13.8–16.4 s as one program of both halves, 11.4–15.1 s so; ``benchmarks/README.md``)."""
-    if key not in _SINGLE_START:
-        c = consts
-        first = _tangents.lower(z, c["vehicle"], c["lo"], c["hi"], sway,
-                                squarings=static["squarings"], num_times=static["num_times"])
-        second = _finish.lower(z, first.out_info, c["obstacles"], c["goal"], c["heading"],
-                               c["lo"], c["hi"], sway, t0, c["logit_allowed"], c["tol2"],
-                               c["heading_scale"], num_times=static["num_times"],
-                               has_heading=static["has_heading"])
-        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="tune-compile") as pool:
-            _SINGLE_START[key] = tuple(pool.map(lambda lowered: lowered.compile(),
-                                                (first, second)))
+    threads by :func:`_compile_single_start` (XLA compiles each mostly on one core: the
+    README tune's first call took 13.8–16.4 s as one program of both halves, 11.4–15.1 s
+    so; ``benchmarks/README.md``)."""
+    with _SINGLE_START_LOCK:
+        if key not in _SINGLE_START:
+            _SINGLE_START[key] = _compile_single_start(z, consts, static, sway, t0)
     return _SINGLE_START[key]
+
+
+def _compile_single_start(z, consts, static, sway, t0):
+    """Both single-start programs traced and lowered in turn, then compiled side by side."""
+    c = consts
+    first = _tangents.lower(z, c["vehicle"], c["lo"], c["hi"], sway,
+                            squarings=static["squarings"], num_times=static["num_times"])
+    second = _finish.lower(z, first.out_info, c["obstacles"], c["goal"], c["heading"],
+                           c["lo"], c["hi"], sway, t0, c["logit_allowed"], c["tol2"],
+                           c["heading_scale"], num_times=static["num_times"],
+                           has_heading=static["has_heading"])
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="tune-compile") as pool:
+        return tuple(pool.map(lambda lowered: lowered.compile(), (first, second)))
 
 
 def _run_single(programs, z, consts, sway, t0):
@@ -412,7 +416,7 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     rows = min(MAX_ROWS, 1 << (count - 1).bit_length())
 
     def run_program(z, idx):
-        if idx.shape[0] == 1 and SINGLE_START_GRADIENT == "forward":
+        if idx.shape[0] == 1:
             zz, ss, tt = as_dtype(z), as_dtype(sway[idx]), as_dtype(t0[idx])
             programs = _single_start_programs(shape_key, zz, consts, static, ss, tt)
             out = _run_single(programs, zz, consts, ss, tt)
@@ -455,7 +459,7 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     # compiled it (a tune of the same shape ran before): compiling it for them costs more
     # than it saves within one call (benchmarks/README.md).
     shape_key = _shape_key(consts, static, m)
-    tail = max(1, rows // 4) if rows >= 4 and shape_key in _ONE_ROW_COMPILED else 0
+    tail = max(1, rows // 4) if rows >= 4 and shape_key in _SINGLE_START else 0
     show = count >= 8 if progress is None else bool(progress)
     with progress_bar(count, show, desc="tune_plans", unit="start") as bar, \
             ThreadPoolExecutor(max_workers=WORKERS, thread_name_prefix="tune_plans-eval") \
@@ -466,8 +470,6 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
             lambda b, evaluate: _solve(minimize, evaluate, z0[b], steps, lo, hi, sway[b],
                                        goal, float(goal_tolerance), float(min_pass),
                                        goal_heading, heading_tolerance))
-    if rows == 1:
-        _ONE_ROW_COMPILED.add(shape_key)
     vel = np.stack([r["velocities"] for r in results])
     dur = np.stack([r["durations"] for r in results])
     keys = ("objective", "p_pass", "goal_distance", "heading_error", "feasible", "converged",
@@ -479,10 +481,6 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     info["best"] = int(np.argmin(score)) if np.isfinite(score).any() \
         else int(np.argmin(info["violation"]))
     return Plan(jnp.asarray(vel, dtype), jnp.asarray(dur, dtype)), info
-
-
-#: The shapes (``_shape_key``) whose one-row program has run in this process.
-_ONE_ROW_COMPILED = set()
 
 
 def _shape_key(consts, static, num_maneuvers):
