@@ -43,9 +43,11 @@ progress (``cos ψ_e < 1``), by about ``½ u_r Σ_ψψ`` per second before the f
 **Discretisation**, on a grid of steps of length ``h``, each step within one maneuver
 (of constant ``A₀``, ``d``), exact for the linear part and stiffly stable:
 
-- mean, exponential Heun: with ``N(e) = F(e) − A₀e − d``, ``Φ = e^{A₀h}`` and
-  ``G = ∫₀^h e^{A₀s} ds``, ``m* = Φm + G(d + N(m))`` and
-  ``m⁺ = Φm + G(d + ½(N(m) + N(m*)))``;
+- mean, exponential Heun on ``MEAN_SUBSTEPS`` sub-steps of length ``k = h/S``: with
+  ``N(e) = F(e) − A₀e − d``, ``Φ = e^{A₀k}`` and ``G = ∫₀^k e^{A₀s} ds``,
+  ``m* = Φm + G(d + N(m))`` and ``m⁺ = Φm + G(d + ½(N(m) + N(m*)))``, the step's
+  midpoint after half of them (the sub-steps resolve a fast loop's transient after a
+  maneuver end, which one step of a coarse grid did not);
 - covariance, splitting ``A(m) = A₀ + ΔA``: the exact reference-linear flow
   ``Σ ← ΦΣΦᵀ + Q`` (the operators of ``_transition``) and ``Σ ← BΣBᵀ`` with
   ``B = e^{hΔA}``, ``ΔA = A(m_mid + δ) − A₀`` (a third-order series; ``‖hΔA‖`` is small), in alternating
@@ -127,6 +129,8 @@ class GridSchedule(NamedTuple):
     jumps: jax.Array       # (M, 6) the jump −Δν_r after each maneuver (zero after the last)
     idle: jax.Array        # () the table row of zero length
     ok: jax.Array          # () the operators are within their doublings
+    phi_sub: jax.Array     # (4M + 1, 6, 6) e^{A₀h/S}, S = MEAN_SUBSTEPS: the mean's sub-steps
+    g_sub: jax.Array       # (4M + 1, 6, 6) ∫₀^{h/S} e^{A₀s} ds
 
 
 def grid_schedule(a0, w, velocities, durations, num_times, squarings):
@@ -169,8 +173,8 @@ def grid_schedule(a0, w, velocities, durations, num_times, squarings):
     lengths = lengths.at[jnp.where(kind > 0, kind, 4), idx].set(h, mode="drop")
     # One more row of zero length: the inert step that pads the events to pairs.
     lengths = jnp.append(lengths.reshape(-1), 0.0)
-    phi_h, g_h, q_h, ok_ops = transition(jnp.concatenate([jnp.tile(a0, (4, 1, 1)), a0[:1]]),
-                                         None, w, 0.5 * lengths, squarings, integral=True)
+    phi_h, g_h, q_h, phi_s, g_s, ok_ops = step_operators(
+        jnp.concatenate([jnp.tile(a0, (4, 1, 1)), a0[:1]]), w, lengths, squarings)
     jumps = jnp.concatenate([velocities[1:] - velocities[:-1], jnp.zeros((1, 3), dtype)])
     jumps = jnp.concatenate([jumps, jnp.zeros_like(jumps)], axis=-1)
     place, boundary = inverse[: num_times - 1], inverse[num_times - 1:]
@@ -178,16 +182,43 @@ def grid_schedule(a0, w, velocities, durations, num_times, squarings):
     return GridSchedule(idx, kind * num + idx, h, right_b & (idx < num - 1),
                         place, boundary, out_idx, grid, mm(phi_h, phi_h),
                         congruence(phi_h, q_h) + q_h, g_h + mm(phi_h, g_h), jumps,
-                        jnp.asarray(4 * num), jnp.all(ok_ops))
+                        jnp.asarray(4 * num), jnp.all(ok_ops), phi_s, g_s)
+
+
+#: Sub-steps of the mean path per step (a power of 2; exponential Heun on each, with
+#: the operators over ``h/S``). A fast closed loop's transient after a maneuver end is
+#: over within one step of a coarse grid (the Otter's fastest modes, −17 and −8 s⁻¹,
+#: against knots 0.5 s apart on its 50 s turn), where one Heun step of the remainder
+#: ``N`` misplaced the mean path: its cross-track mean was 9 mm off that of 0.025 s
+#: steps, P_pass of a wall alongside its turn 0.009 above the converged value at the
+#: default 101 knots (0.005 with 4 sub-steps, 0.0045 with 16; see
+#: ``benchmarks/README.md``). The sub-steps cost drift evaluations only.
+MEAN_SUBSTEPS = 4
+
+
+def step_operators(a, w, lengths, squarings):
+    """The operators of steps of ``lengths`` (N,) under ``a`` (N, 6, 6): ``(Φ, G, Q)``
+    over half of each (the Strang halves; :func:`._transition.transition`, whose
+    doublings ``squarings`` cover the half), ``(Φ, G)`` over ``1/MEAN_SUBSTEPS`` of each
+    (the mean's sub-steps), and the operators' ``ok``. The sub-step's are computed, and
+    doubled to the half."""
+    phi, g, q, ok = transition(a, None, w, lengths / MEAN_SUBSTEPS, squarings,
+                               integral=True)
+    phi_s, g_s = phi, g
+    for _ in range(MEAN_SUBSTEPS.bit_length() - 2):
+        phi, g, q = mm(phi, phi), g + mm(phi, g), congruence(phi, q) + q
+    return phi, g, q, phi_s, g_s, ok
 
 
 def mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h, cov=None, shift=None):
     """One step of the noise-free path, and the linearisation along it; see the module
     docstring.
 
-    Returns ``(m⁺, Bᵀ, m_mid)``: the new point of the path (before any jump); the
-    transpose of ``B = e^{hΔA}`` with ``ΔA = A − A₀``, the factor that the linearised
-    error's flow adds to the reference-linear one; and the step's midpoint.
+    Returns ``(m⁺, Bᵀ, m_mid)``: the new point of the path (before any jump), by
+    ``MEAN_SUBSTEPS`` exponential Heun sub-steps (operators ``sched.phi_sub``,
+    ``sched.g_sub``); the transpose of ``B = e^{hΔA}`` with ``ΔA = A − A₀``, the factor
+    that the linearised error's flow adds to the reference-linear one; and the path at
+    the step's midpoint (after half of the sub-steps).
     ``A`` is the Jacobian at ``m_mid + shift`` (the mean, with the correction ``δ`` as
     ``shift``); given the covariance ``cov``
     (``linearization="sigma"``), it is the statistical linearisation ``E[∂F/∂e]`` over
@@ -195,16 +226,20 @@ def mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h, cov=None, sh
     the covariance equation), by the unscented points of :func:`sigma_points`.
     """
     a, dj, nu, trim = a0[j], d[j], velocities[j], trims.at(j)
-    lin = mv(sched.phi[f], m)
-    gg = sched.g[f]
+    phi, gg = sched.phi_sub[f], sched.g_sub[f]
 
     def n(e):
         return local_drift(vehicle, trim, nu, e) - mv(a, e) - dj
 
-    n0 = n(m)
-    pred = lin + mv(gg, dj + n0)
-    new = lin + mv(gg, dj + 0.5 * (n0 + n(pred)))
-    mid = 0.5 * (m + new)
+    def heun(_, x):
+        lin = mv(phi, x)
+        n0 = n(x)
+        pred = lin + mv(gg, dj + n0)
+        return lin + mv(gg, dj + 0.5 * (n0 + n(pred)))
+
+    half = MEAN_SUBSTEPS // 2
+    mid = jax.lax.fori_loop(0, half, heun, m)
+    new = jax.lax.fori_loop(0, half, heun, mid)
     if cov is None:
         jac = local_jacobian_t(vehicle, trim, nu, mid if shift is None else mid + shift)
     else:
@@ -608,9 +643,9 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
     dl = jnp.where(at_origin[:, None], 0.0, deltas[event])
     closure_rate = jnp.where(at_origin[:, None, None], 0.0, unpack_sym(rates[event], 6))
     h = times - base_t  # >= 0 by the choice of base; unclipped, for exact derivatives
-    phi_h, g_h, q_h, ok_ops = transition(a0[idx], None, w, 0.5 * h, squarings,
-                                         integral=True)
-    tables = sched._replace(phi=mm(phi_h, phi_h), g=g_h + mm(phi_h, g_h))
+    phi_h, g_h, q_h, phi_s, g_s, ok_ops = step_operators(a0[idx], w, h, squarings)
+    tables = sched._replace(phi=mm(phi_h, phi_h), g=g_h + mm(phi_h, g_h), phi_sub=phi_s,
+                            g_sub=g_s)
     rows = jnp.arange(times.shape[0])
     new, b_t, mid = jax.vmap(lambda m_, j, f, h_, c_, dl_: mean_step(
         vehicle, trims, a0, d, velocities, tables, m_, j, f, h_,

@@ -61,15 +61,14 @@ from ._crossings import position_moments, velocity_slope
 from ._dynamics import error_dynamics, hurwitz
 from ._estimators import ESTIMATORS, group_obstacles
 from ._extended import (CORRECTION_SIZE, MAX_HEADING_ERROR, GridSchedule, moment_checks,
-                        scan_events)
+                        scan_events, step_operators)
 from ._jit import jit
-from ._linalg import congruence, mv, unpack_sym
+from ._linalg import congruence, mm, mv, unpack_sym
 from ._moments import RESULTS, result_code
 from ._nodes import nodes_process, secant_slopes
 from ._nonlinear import local_drift
 from ._plan import arc, compose, start_poses
 from ._risk import risk_on_grid
-from ._transition import transition
 
 
 class StepTables(NamedTuple):
@@ -82,6 +81,8 @@ class StepTables(NamedTuple):
     phi: jax.Array         # (L + 1, 6, 6) Φ_h, and the idle row (I)
     g: jax.Array           # (L + 1, 6, 6) ∫₀^h e^{A₀s} ds (0 for idle)
     q: jax.Array           # (L + 1, 6, 6) Q_h (0 for idle)
+    phi_sub: jax.Array     # (L + 1, 6, 6) Φ over h/S (S = MEAN_SUBSTEPS), and I
+    g_sub: jax.Array       # (L + 1, 6, 6) ∫₀^{h/S} e^{A₀s} ds, and 0
     arcs: jax.Array        # (L, n, 3) the reference pose after k = 1..n steps, local
     ok: jax.Array          # (L,) the operators are within their doublings
     usable: jax.Array      # (L,) the trim can be held and its loop is Hurwitz
@@ -94,14 +95,17 @@ def step_tables(vehicle, velocities, durations, *, steps, squarings, checks_trim
     trims = vehicle.trim(velocities)
     a0, d, w = error_dynamics(vehicle, velocities, trims)
     h = durations / steps
-    phi, g, q, ok = transition(a0, None, w, h, squarings, integral=True)
+    # The half step's operators (and the mean's sub-steps'), doubled to the step.
+    phi, g, q, phi_s, g_s, ok = step_operators(a0, w, h, squarings)
+    phi, g, q = mm(phi, phi), g + mm(phi, g), congruence(phi, q) + q
     eye = jnp.eye(6, dtype=a0.dtype)[None]
     zero = jnp.zeros_like(eye)
     k = jnp.arange(1, steps + 1, dtype=h.dtype)
     arcs = arc(velocities[:, None, :], h[:, None] * k)
     usable = trims.ok & (hurwitz(a0) if checks_trims else jnp.ones_like(trims.ok))
     return StepTables(trims, a0, d, h, jnp.concatenate([phi, eye]),
-                      jnp.concatenate([g, zero]), jnp.concatenate([q, zero]), arcs,
+                      jnp.concatenate([g, zero]), jnp.concatenate([q, zero]),
+                      jnp.concatenate([phi_s, eye]), jnp.concatenate([g_s, zero]), arcs,
                       jnp.broadcast_to(ok, h.shape), usable)
 
 
@@ -142,7 +146,8 @@ def sequence_moments(vehicle, tables, velocities, seq, mean0, cov0, linearizatio
         sched = GridSchedule(idx_e, trim_e, h_e, jump_e, jnp.arange(num * n_e),
                              jnp.arange(num) * n_e + n_e - 1,
                              jnp.concatenate([idx[:1], idx]), None, tables.phi, tables.q,
-                             tables.g, jumps, jnp.asarray(idle), jnp.asarray(True))
+                             tables.g, jumps, jnp.asarray(idle), jnp.asarray(True),
+                             tables.phi_sub, tables.g_sub)
         means, covs, deltas, _, _ = scan_events(vehicle, tables.trims.at(seq), tables.a0[seq],
                                           tables.d[seq], vel, sched, mean0, cov0,
                                           linearization == "sigma")
@@ -297,7 +302,8 @@ def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
                              jnp.zeros((n,), bool), jnp.arange(n), jnp.asarray([n - 1]),
                              jnp.zeros((n + 1,), jnp.int32), None, tables.phi, tables.q,
                              tables.g, jnp.zeros((1, 6), mean.dtype),
-                             jnp.asarray(tables.h.shape[0]), jnp.asarray(True))
+                             jnp.asarray(tables.h.shape[0]), jnp.asarray(True),
+                             tables.phi_sub, tables.g_sub)
         means, packed, deltas, corr_end, _ = scan_events(
             vehicle, tables.trims.at(trim[None]), tables.a0[trim][None],
             tables.d[trim][None], velocities[trim][None], sched, mean, cov,
