@@ -48,12 +48,16 @@ progress (``cos ψ_e < 1``), by about ``½ u_r Σ_ψψ`` per second before the f
   ``m* = Φm + G(d + N(m))`` and ``m⁺ = Φm + G(d + ½(N(m) + N(m*)))``, the step's
   midpoint after half of them (the sub-steps resolve a fast loop's transient after a
   maneuver end, which one step of a coarse grid did not);
-- covariance, splitting ``A(m) = A₀ + ΔA``: the exact reference-linear flow
-  ``Σ ← ΦΣΦᵀ + Q`` (the operators of ``_transition``) and ``Σ ← BΣBᵀ`` with
-  ``B = e^{hΔA}``, ``ΔA = A(m_mid + δ) − A₀`` (a third-order series; ``‖hΔA‖`` is small), in alternating
-  order from step to step, so that every pair of steps is a symmetric composition; the
-  partial step to a requested time (:func:`moments_at`) is a Strang step;
-- the correction ``δ``, split the same way (``δ ← BΦδ + BGc`` or ``ΦBδ + Gc``), with
+- covariance, splitting ``A(m) = A₀ + ΔA``: the exact reference-linear flow over half
+  a step, ``Σ ← Φ½ΣΦ½ᵀ + Q½`` (the operators of ``_transition`` over ``h/2``), then
+  ``Σ ← BΣBᵀ`` with ``B = e^{hΔA}``, ``ΔA = A(m_mid + δ) − A₀`` (a third-order series;
+  ``‖hΔA‖`` is small), then the other half: a Strang step at every event. (The steps
+  used to alternate ``B`` after and before a whole step's flow, a symmetric composition
+  over each pair at two products fewer; but every other knot then carried the first-order
+  error of one Lie step, which a stiff loop makes large: the Otter's surge-velocity std
+  was ±6.7 % off at alternate knots 0.5 s apart, and P_pass of a wall alongside its turn
+  0.012 low. The moments at every knot are used, by the interpolation of ``_nodes``.)
+- the correction ``δ``, split the same way (``δ ← Φ½B(Φ½δ + G½c) + G½c``), with
   ``c = ½ tr(∂²F Σ)`` by central differences (:func:`curvature_drift`) once per pair of
   steps, at the point between them (the midpoint rule over the pair); in the partial
   step at the step's midpoint, with the mean of its two covariances;
@@ -123,9 +127,9 @@ class GridSchedule(NamedTuple):
     boundary: jax.Array    # (M,) the event that ends at each maneuver's end
     out_idx: jax.Array     # (K,) maneuver of each grid time (left limits)
     grid: jax.Array        # (K,) the grid times
-    phi: jax.Array         # (4M + 1, 6, 6) e^{A₀h} per (kind, maneuver), and idle
-    q: jax.Array           # (4M + 1, 6, 6) the noise integral over h
-    g: jax.Array           # (4M + 1, 6, 6) ∫₀^h e^{A₀s} ds
+    phi: jax.Array         # (4M + 1, 6, 6) e^{A₀h/2} per (kind, maneuver), and idle
+    q: jax.Array           # (4M + 1, 6, 6) the noise integral over h/2
+    g: jax.Array           # (4M + 1, 6, 6) ∫₀^{h/2} e^{A₀s} ds (the Strang halves)
     jumps: jax.Array       # (M, 6) the jump −Δν_r after each maneuver (zero after the last)
     idle: jax.Array        # () the table row of zero length
     ok: jax.Array          # () the operators are within their doublings
@@ -180,8 +184,7 @@ def grid_schedule(a0, w, velocities, durations, num_times, squarings):
     place, boundary = inverse[: num_times - 1], inverse[num_times - 1:]
     out_idx = jnp.concatenate([jnp.zeros((1,), idx.dtype), idx[place]])
     return GridSchedule(idx, kind * num + idx, h, right_b & (idx < num - 1),
-                        place, boundary, out_idx, grid, mm(phi_h, phi_h),
-                        congruence(phi_h, q_h) + q_h, g_h + mm(phi_h, g_h), jumps,
+                        place, boundary, out_idx, grid, phi_h, q_h, g_h, jumps,
                         jnp.asarray(4 * num), jnp.all(ok_ops), phi_s, g_s)
 
 
@@ -474,28 +477,25 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
 
     def one(carry, x):
         m, cov, dl = carry
-        j, f, h, jump, b_first = x
+        j, f, h, jump = x
         new, b_t, _ = mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h,
                                 cov if statistical else None, dl if closure else None)
-        # B after the linear flow, ``B(ΦΣΦᵀ + Q)Bᵀ``, or before it, ``Φ(BΣBᵀ)Φᵀ + Q``:
-        # one expression with the factors chosen by ``b_first``, so that the step is
-        # traced (and compiled) once for both. Only the triangles are stored
-        # (pack_sym), so the products are not symmetrised.
-        phi_t, q = mt(sched.phi[f]), sched.q[f]
-        first, second = jnp.where(b_first, b_t, phi_t), jnp.where(b_first, phi_t, b_t)
-        cov = (transposed_sandwich(second, transposed_sandwich(first, cov)
-                                   + jnp.where(b_first, 0.0, q)) + jnp.where(b_first, q, 0.0))
+        # A Strang step, half the linear flow, B, half the linear flow:
+        # ``Φ½ B (Φ½ΣΦ½ᵀ + Q½) Bᵀ Φ½ᵀ + Q½``. Only the triangles are stored (pack_sym),
+        # so the products are not symmetrised.
+        ph_t, qh = mt(sched.phi[f]), sched.q[f]
+        cov = transposed_sandwich(ph_t, transposed_sandwich(
+            b_t, transposed_sandwich(ph_t, cov) + qh)) + qh
         new = new - jnp.where(jump, sched.jumps[j], 0.0)
-        return (new, cov, dl), (new, cov, b_t, mm(first, second))
+        return (new, cov, dl), (new, cov, b_t, mm(mm(ph_t, b_t), ph_t))
 
     def pair(carry, x):
-        # Two steps, the correction B after the linear flow, then before it: a
-        # symmetric composition, second order like Strang's, at 2/3 of its products.
+        # Two steps, each a Strang step (second order at every event, not only at the
+        # pair's end; see the module docstring), with the closure once per pair.
         m, cov, corr = carry
         dl, kappa = corr[:6], corr[6:].reshape(6, 6, 6)
         x1, x2 = jax.tree.map(lambda v: v[0], x), jax.tree.map(lambda v: v[1], x)
-        _, (ms, covs, bs, flows) = jax.lax.scan(one, (m, cov, dl),
-                                                 x + (jnp.array([False, True]),))
+        _, (ms, covs, bs, flows) = jax.lax.scan(one, (m, cov, dl), x)
         (m1, m2), (cov1, cov2), (b1, b2), (p1_t, p2_t) = ms, covs, bs, flows
         f1, f2, h1, h2 = x1[1], x2[1], x1[2], x2[2]
         if closure:
@@ -524,8 +524,12 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
             # pair).
             c = curvature_drift(vehicle, trims, velocities, x2[0], m1, cov1, cov1)
             packed_rate = jnp.zeros((21,), m1.dtype)
-        dl1 = mtv(b1, mv(sched.phi[f1], dl) + mv(sched.g[f1], c))
-        dl2 = mv(sched.phi[f2], mtv(b2, dl1)) + mv(sched.g[f2], c)
+        def strang(delta, b_t, f):  # as the covariance: half the flow, B, half the flow
+            half = mv(sched.g[f], c)
+            return mv(sched.phi[f], mtv(b_t, mv(sched.phi[f], delta) + half)) + half
+
+        dl1 = strang(dl, b1, f1)
+        dl2 = strang(dl1, b2, f2)
         corr = jnp.concatenate([dl2, kappa.reshape(-1)])
         return (m2, cov2, corr), (jnp.stack([m1, m2]),
                                   jnp.stack([pack_sym(cov1), pack_sym(cov2)]),
@@ -644,8 +648,7 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
     closure_rate = jnp.where(at_origin[:, None, None], 0.0, unpack_sym(rates[event], 6))
     h = times - base_t  # >= 0 by the choice of base; unclipped, for exact derivatives
     phi_h, g_h, q_h, phi_s, g_s, ok_ops = step_operators(a0[idx], w, h, squarings)
-    tables = sched._replace(phi=mm(phi_h, phi_h), g=g_h + mm(phi_h, g_h), phi_sub=phi_s,
-                            g_sub=g_s)
+    tables = sched._replace(phi_sub=phi_s, g_sub=g_s)
     rows = jnp.arange(times.shape[0])
     new, b_t, mid = jax.vmap(lambda m_, j, f, h_, c_, dl_: mean_step(
         vehicle, trims, a0, d, velocities, tables, m_, j, f, h_,

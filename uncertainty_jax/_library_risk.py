@@ -81,6 +81,9 @@ class StepTables(NamedTuple):
     phi: jax.Array         # (L + 1, 6, 6) Φ_h, and the idle row (I)
     g: jax.Array           # (L + 1, 6, 6) ∫₀^h e^{A₀s} ds (0 for idle)
     q: jax.Array           # (L + 1, 6, 6) Q_h (0 for idle)
+    phi_half: jax.Array    # (L + 1, 6, 6) Φ, G, Q over h/2 (the extended step's Strang
+    g_half: jax.Array      #   halves), and the idle row's I, 0, 0
+    q_half: jax.Array
     phi_sub: jax.Array     # (L + 1, 6, 6) Φ over h/S (S = MEAN_SUBSTEPS), and I
     g_sub: jax.Array       # (L + 1, 6, 6) ∫₀^{h/S} e^{A₀s} ds, and 0
     arcs: jax.Array        # (L, n, 3) the reference pose after k = 1..n steps, local
@@ -96,8 +99,8 @@ def step_tables(vehicle, velocities, durations, *, steps, squarings, checks_trim
     a0, d, w = error_dynamics(vehicle, velocities, trims)
     h = durations / steps
     # The half step's operators (and the mean's sub-steps'), doubled to the step.
-    phi, g, q, phi_s, g_s, ok = step_operators(a0, w, h, squarings)
-    phi, g, q = mm(phi, phi), g + mm(phi, g), congruence(phi, q) + q
+    phi_h, g_h, q_h, phi_s, g_s, ok = step_operators(a0, w, h, squarings)
+    phi, g, q = mm(phi_h, phi_h), g_h + mm(phi_h, g_h), congruence(phi_h, q_h) + q_h
     eye = jnp.eye(6, dtype=a0.dtype)[None]
     zero = jnp.zeros_like(eye)
     k = jnp.arange(1, steps + 1, dtype=h.dtype)
@@ -105,6 +108,8 @@ def step_tables(vehicle, velocities, durations, *, steps, squarings, checks_trim
     usable = trims.ok & (hurwitz(a0) if checks_trims else jnp.ones_like(trims.ok))
     return StepTables(trims, a0, d, h, jnp.concatenate([phi, eye]),
                       jnp.concatenate([g, zero]), jnp.concatenate([q, zero]),
+                      jnp.concatenate([phi_h, eye]), jnp.concatenate([g_h, zero]),
+                      jnp.concatenate([q_h, zero]),
                       jnp.concatenate([phi_s, eye]), jnp.concatenate([g_s, zero]), arcs,
                       jnp.broadcast_to(ok, h.shape), usable)
 
@@ -145,8 +150,8 @@ def sequence_moments(vehicle, tables, velocities, seq, mean0, cov0, linearizatio
         jump_e = (jnp.tile(jnp.arange(n_e), num) == n_e - 1) & (idx_e < num - 1)
         sched = GridSchedule(idx_e, trim_e, h_e, jump_e, jnp.arange(num * n_e),
                              jnp.arange(num) * n_e + n_e - 1,
-                             jnp.concatenate([idx[:1], idx]), None, tables.phi, tables.q,
-                             tables.g, jumps, jnp.asarray(idle), jnp.asarray(True),
+                             jnp.concatenate([idx[:1], idx]), None, tables.phi_half,
+                             tables.q_half, tables.g_half, jumps, jnp.asarray(idle), jnp.asarray(True),
                              tables.phi_sub, tables.g_sub)
         means, covs, deltas, _, _ = scan_events(vehicle, tables.trims.at(seq), tables.a0[seq],
                                           tables.d[seq], vel, sched, mean0, cov0,
@@ -300,8 +305,8 @@ def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
         zeros = jnp.zeros((n,), jnp.int32)
         sched = GridSchedule(zeros, jnp.full((n,), trim), jnp.full((n,), tables.h[trim]),
                              jnp.zeros((n,), bool), jnp.arange(n), jnp.asarray([n - 1]),
-                             jnp.zeros((n + 1,), jnp.int32), None, tables.phi, tables.q,
-                             tables.g, jnp.zeros((1, 6), mean.dtype),
+                             jnp.zeros((n + 1,), jnp.int32), None, tables.phi_half,
+                             tables.q_half, tables.g_half, jnp.zeros((1, 6), mean.dtype),
                              jnp.asarray(tables.h.shape[0]), jnp.asarray(True),
                              tables.phi_sub, tables.g_sub)
         means, packed, deltas, corr_end, _ = scan_events(
