@@ -381,14 +381,15 @@ def test_otter_turn_against_nonlinear_monte_carlo(scheduled=False):
     assert np.max(np.abs(at_mean.mean[:, 4] - mean[:, 4])) < 5e-3
     # The reference's turn centre is (0 + 20·1.5, 10); the path swings outward (−y side).
     wall = uj.Segment([30.0, -0.05], [45.0, -0.05])
-    # 501 knots: at the default 101 (0.5 s apart on this 50 s plan, ‖A₀‖₁h ≈ 10) the
-    # stepped moments are 3.5 % off and P_pass 0.014 optimistic (benchmarks/README.md).
-    p = float(uj.pass_probability(model, TURN, [wall], linearization="sigma",
-                                  num_steps=501))
+    # At the default 101 knots (0.5 s apart on this 50 s plan, ‖A₀‖₁h ≈ 10): before the
+    # mean's sub-steps and the Strang step at every knot (_extended) this needed 501.
+    p = float(uj.pass_probability(model, TURN, [wall], linearization="sigma"))
+    p_mean = float(uj.pass_probability(model, TURN, [wall]))
     frac = float(samples.pass_fraction([wall]))
     se = np.sqrt(frac * (1 - frac) / n)
     assert 0.05 < frac < 0.95
     assert abs(p - frac) < 0.01 + 2 * se, (p, frac, se)
+    assert abs(p_mean - frac) < 0.01 + 2 * se, (p_mean, frac, se)
 
 
 def test_hurwitz_test_against_numpy_eigenvalues():

@@ -440,10 +440,12 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
       (adaptive) or 301 (uniform).
     - ``placement``: ``"adaptive"`` or ``"uniform"``, as above. The union bound sums over
       the instants, so its value depends on where they are.
-    - ``num_steps``: adaptive only, the moments' even grid (>= 3; default 101). A
-      fast closed loop over a long plan needs more: the Otter's 50 s turn (knots 0.5 s
-      apart, ‖A₀‖₁h ≈ 10) was 0.014 optimistic at 101 and within the Monte Carlo's 2σ at
-      401–501 (``benchmarks/README.md``).
+    - ``num_steps``: adaptive only, the moments' even grid (>= 3; default 101). The
+      error of the stepped moments grows with ``‖A₀‖₁·T/num_steps``: on the Otter's
+      50 s turn (knots 0.5 s apart, ‖A₀‖₁h ≈ 10) P_pass of a wall along the turn is
+      0.8685 at 101 against 0.8717 at 501 and a nonlinear Monte Carlo of
+      0.8771 ± 0.0023 (``benchmarks/README.md``); a faster loop or a longer plan needs
+      more.
     - ``initial_mean``, ``initial_cov``: as in :func:`propagate`.
     - ``log_failure``: return ``log(1 − P_pass)`` instead, accurate where ``P_pass ≈ 1``
       (use it as a risk objective for tuning).
