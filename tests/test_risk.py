@@ -481,7 +481,11 @@ def _check_against_central_differences(total, args, rng):
     dirs = [rng.standard_normal(np.shape(a)) for a in args]
     dirs[0][..., 1] = 0.0  # no sway
     dirs[3] = 1e-4 * (dirs[3] + dirs[3].T)
-    h = 1e-5
+    # The placed instants make P_pass piecewise smooth: its slope jumps where an instant
+    # crosses a knot or a pilot point of the density (by 3.5e-4 relative at one, which
+    # lies 6e-6 from the two-plan case's point along its direction since the Strang step
+    # of 2026-12-18; h = 1e-5 straddled it). This step keeps clear of it.
+    h = 1e-6
     plus = total(*(a + h * d for a, d in zip(args, dirs)))
     minus = total(*(a - h * d for a, d in zip(args, dirs)))
     fd = float(plus - minus) / (2 * h)
