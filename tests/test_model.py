@@ -197,7 +197,11 @@ def test_model_is_jittable_vmappable_and_differentiable_in_plan_and_parameters()
     assert 0.05 < p0 < 0.95
     np.testing.assert_allclose(jax.jit(p_pass)(1.0, 1.5), p0, rtol=1e-10)
     g = jax.grad(p_pass, argnums=(0, 1))(1.0, 1.5)
-    h = 1e-5
+    # 1e-6: the placed instants make P_pass piecewise smooth (its slope jumps where an
+    # instant crosses a knot), and in the surge its higher derivatives are large; since
+    # the Strang step a kink lies 9e-6 from this point and h = 1e-5 was 1.4e-4 off the
+    # gradient, h = 1e-6 4e-7 and h = 1e-7 5e-9 (2026-12-18).
+    h = 1e-6
     fd = [(p_pass(1.0 + h, 1.5) - p_pass(1.0 - h, 1.5)) / (2 * h),
           (p_pass(1.0, 1.5 + h) - p_pass(1.0, 1.5 - h)) / (2 * h)]
     np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-7)
