@@ -194,8 +194,9 @@ def grid_schedule(a0, w, velocities, durations, num_times, squarings):
 #: against knots 0.5 s apart on its 50 s turn), where one Heun step of the remainder
 #: ``N`` misplaced the mean path: its cross-track mean was 9 mm off that of 0.025 s
 #: steps, P_pass of a wall alongside its turn 0.009 above the converged value at the
-#: default 101 knots (0.005 with 4 sub-steps, 0.0045 with 16; see
-#: ``benchmarks/README.md``). The sub-steps cost drift evaluations only.
+#: default 101 knots (0.0044 with 4 sub-steps, 0.0045 with 16: the rest was the
+#: covariance's; see ``benchmarks/README.md``). The sub-steps cost drift evaluations
+#: only.
 MEAN_SUBSTEPS = 4
 
 
