@@ -115,6 +115,21 @@ def test_risk_nodes_benchmark_quick(tmp_path):
 
 
 @pytest.mark.slow
+def test_first_calls_benchmark_quick(tmp_path):
+    data = _run_quick(tmp_path, "first_calls")
+    rows = {r["case"]: r for r in data["rows"]}
+    assert set(rows) == {"propagate", "fwd"} and set(data["summary"]) == set(rows)
+    for row in rows.values():
+        # A first call compiles (tracing and XLA both seen), the second does not.
+        assert row["trace_s"] > 0 and row["xla_s"] > 0 and row["first_s"] > row["second_s"]
+    # The child process ran the README's call: its P_pass is the one computed here.
+    import uncertainty_jax as uj
+    p = uj.pass_probability(uj.towing_tank(), uj.paper_plan(),
+                            [uj.Segment((4.45, 1.0), (4.45, 3.4))])
+    assert abs(rows["fwd"]["value"] - float(p)) < 1e-12
+
+
+@pytest.mark.slow
 def test_fidelity_benchmark_quick(tmp_path):
     data = _run_quick(tmp_path, "fidelity")
     rows = data["rows"]
