@@ -2,7 +2,7 @@
 compilation cache, each first call split into JAX's tracing, lowering to MLIR and XLA's
 compilation (JAX's own monitoring events), and the same call a second time.
 
-    python benchmarks/first_calls.py                 # 3 rounds of every case (about 5 min)
+    python benchmarks/first_calls.py                 # 3 rounds of every case (about 7 min)
     python benchmarks/first_calls.py --cases fwd grad --rounds 5
     python benchmarks/first_calls.py --cache /tmp/jax-cache   # a later session's first calls
 
@@ -29,6 +29,7 @@ import collections
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import time
@@ -148,13 +149,12 @@ def main():
             print(f"round {r + 1}/{rounds} {case:9s} first {row['first_s']:6.2f} s "
                   f"(trace {row['trace_s']:.2f}, lower {row['lower_s']:.2f}, "
                   f"XLA {row['xla_s']:.2f}), second {row['second_s']:.4f} s", flush=True)
-    sys.path.insert(0, here)
     from _common import environment
 
     summary = {}
     for case in cases:
         got = [row for row in rows if row["case"] == case]
-        summary[case] = {key: {"median": float(sorted(x[key] for x in got)[len(got) // 2]),
+        summary[case] = {key: {"median": statistics.median(x[key] for x in got),
                                "min": min(x[key] for x in got),
                                "max": max(x[key] for x in got)}
                          for key in ("first_s", "trace_s", "lower_s", "xla_s", "second_s")}
