@@ -223,7 +223,7 @@ def local_drift_np(vehicle, vel, e):
 
 
 def ekf_ode_moments(vehicle, velocities, durations, times, rtol=1e-10, atol=1e-14,
-                    sigma=False):
+                    sigma=False, third=False):
     """The extended moment ODEs integrated with solve_ivp, maneuver by maneuver with
     (44)-(45): the noise-free path ṁ = F(m); about the mean μ = m + δ (by default, the
     third-moment closure)
@@ -238,7 +238,8 @@ def ekf_ode_moments(vehicle, velocities, durations, times, rtol=1e-10, atol=1e-1
     factor of Σ (the library's rule). With ``sigma``, the statistical linearisation instead:
     the noise-free path's Jacobian averaged over the 12 points ``m ± √(6 λᵢ) vᵢ`` on Σ's
     principal axes, ``c`` at ``m``, and no third moments. ``times`` sorted. Returns the
-    mean ``m + δ`` (K, 6), and the covariance."""
+    mean ``m + δ`` (K, 6), and the covariance; with ``third``, also the third central
+    moments κ (K, 6, 6, 6)."""
     w = np.zeros((6, 6))
     w[:3, :3] = np.asarray(vehicle.noise)
     velocities = np.asarray(velocities, float)
@@ -246,6 +247,7 @@ def ekf_ode_moments(vehicle, velocities, durations, times, rtol=1e-10, atol=1e-1
     times = np.asarray(times, float)
     mean, cov, delta, kappa = np.zeros(6), np.zeros((6, 6)), np.zeros(6), np.zeros(216)
     out_m, out_c = np.full((len(times), 6), np.nan), np.full((len(times), 6, 6), np.nan)
+    out_k = np.full((len(times), 6, 6, 6), np.nan)
     start = 0.0
     k = np.sqrt(3.0)
     for j, (vel, dur) in enumerate(zip(velocities, durations)):
@@ -318,9 +320,50 @@ def ekf_ode_moments(vehicle, velocities, durations, times, rtol=1e-10, atol=1e-1
                 col = np.argmin(np.abs(sol.t - (times[i] - start)))
                 out_m[i] = sol.y[:6, col] + sol.y[42:48, col]
                 out_c[i] = sol.y[6:42, col].reshape(6, 6)
+                out_k[i] = sol.y[48:, col].reshape(6, 6, 6)
             mean, cov = sol.y[:6, -1].copy(), sol.y[6:42, -1].reshape(6, 6).copy()
             delta, kappa = sol.y[42:48, -1].copy(), sol.y[48:, -1].copy()
         if j + 1 < len(durations):
             mean = mean - _jump(vel, velocities[j + 1])
         start = end
-    return out_m, out_c
+    return (out_m, out_c, out_k) if third else (out_m, out_c)
+
+
+def edgeworth_crossing_rate(m, p, k3, a, u, n, length, sign, nodes=80):
+    """Rice's intensity of crossings of the segment ``a + τu``, ``0 <= τ <= length``, in
+    the direction ``sign`` of ``ṡ = n·ṗ``, under the one-term Edgeworth density of
+    ``x = (s, τ, ṡ)``: ``E[δ(s) (sign ṡ)⁺ 1{τ in span}]`` by brute force, a product
+    Gauss-Legendre rule over τ in the span and ṡ over ±12 conditional standard
+    deviations on the counted side, the density written out with the Hermite tensors
+    in the precision ``Λ = C⁻¹``: ``He_ijk = z_i z_j z_k − z_i Λ_jk − z_j Λ_ik − z_k Λ_ij``,
+    ``z = Λ(x − μ)``. ``m`` (4,), ``p`` (4, 4), ``k3`` (4, 4, 4): the moments and third
+    cumulants of ``(p, ṗ)``. Returns ``(Gaussian, Edgeworth)``."""
+    rows = np.array([[n[0], n[1], 0, 0], [u[0], u[1], 0, 0], [0, 0, n[0], n[1]]])
+    mu = rows @ m - np.array([n @ a, u @ a, 0.0])
+    c = rows @ p @ rows.T
+    kx = np.einsum("ai,bj,ck,ijk->abc", rows, rows, rows, k3)
+    lam = np.linalg.inv(c)
+    x_t, w_t = np.polynomial.legendre.leggauss(nodes)
+    tau, w_tau = 0.5 * length * (x_t + 1), 0.5 * length * w_t
+    gain = c[1:, 0] / c[0, 0]
+    m2 = mu[1:] - gain * mu[0]
+    c2 = c[1:, 1:] - np.outer(gain, c[0, 1:])
+    md = m2[1] + c2[0, 1] / c2[0, 0] * (tau - m2[0])
+    sd = np.sqrt(c2[1, 1] - c2[0, 1] ** 2 / c2[0, 0])
+    if sign < 0:
+        lo, hi = md - 12 * sd, np.minimum(md + 12 * sd, 0.0)
+    else:
+        lo, hi = np.maximum(md - 12 * sd, 0.0), md + 12 * sd
+    live = hi > lo
+    half = 0.5 * (hi - lo)
+    sdot = lo[:, None] + half[:, None] * (x_t[None] + 1)
+    w = w_tau[:, None] * half[:, None] * w_t[None] * np.abs(sdot) * live[:, None]
+    x = np.stack([np.zeros_like(sdot), np.broadcast_to(tau[:, None], sdot.shape), sdot], -1)
+    dx = x - mu
+    z = dx @ lam
+    phi = np.exp(-0.5 * np.einsum("...i,...i", dx, z)) / np.sqrt(
+        (2 * np.pi) ** 3 * np.linalg.det(c))
+    he = (np.einsum("...i,...j,...k->...ijk", z, z, z) - np.einsum("...i,jk->...ijk", z, lam)
+          - np.einsum("...j,ik->...ijk", z, lam) - np.einsum("...k,ij->...ijk", z, lam))
+    corr = np.einsum("ijk,...ijk->...", kx, he) / 6.0
+    return float(np.sum(w * phi)), float(np.sum(w * phi * (1.0 + corr)))

@@ -107,10 +107,14 @@ def _on_library_grid(tank, library, seq, num_times, linearization):
 
 
 @pytest.mark.parametrize("linearization", [pytest.param("reference", marks=pytest.mark.slow),
-                                           "mean"])
+                                           "sigma"])
 def test_pass_probability_from_step_tables_equals_propagate_on_its_grid(tank, uneven,
                                                                           linearization):
-    # Durations 4-7 s, so the grid is uneven; 61 times: 20 steps per maneuver.
+    # Durations 4-7 s, so the grid is uneven; 61 times: 20 steps per maneuver. About the
+    # mean path with sigma points, not with the default closure: the reference rebuilds
+    # the risk from `propagate`'s moments, which carry no third cumulants, and the
+    # default's rates take them (the Edgeworth law); the tree and the fine grid below
+    # check the default.
     seqs = np.array([[0, 1, 2], [3, 3, 0], [0, 2, 1], [1, 0, 3]])
     got = np.asarray(uneven.pass_probability(seqs, OBSTACLES, num_times=61,
                                              linearization=linearization,
@@ -244,7 +248,9 @@ def test_pass_probability_placed_instants_follow_a_fine_grid(tank):
     fine = np.asarray(uj.pass_probability(tank, library.plan(seqs), obstacles,
                                           placement="uniform", num_times=1201))
     assert np.ptp(fine) > 0.5
-    np.testing.assert_allclose(got, fine, atol=3e-3)
+    # 3.0e-3 at most (sequence 161; pass_probability's own placed instants 1.4e-3 there):
+    # a maneuver's instants cannot gather where another maneuver's encounter is.
+    np.testing.assert_allclose(got, fine, atol=4e-3)
     assert np.quantile(np.abs(got - fine), 0.95) < 5e-4
     # Each sequence alone (under jit: no prefixes to find) gives the same values.
     alone = jax.jit(lambda s: library.pass_probability(s, obstacles))(jnp.asarray(seqs[:8]))

@@ -202,9 +202,9 @@ def test_knot_interpolation_follows_the_fine_grid_and_stays_positive(tank, paper
 
     vel, dur = jnp.asarray(paper.velocities), jnp.asarray(paper.durations)
     zero, zeros = jnp.zeros(6), jnp.zeros((6, 6))
-    (knots, m_k, p_k, a_k), ok = jax.jit(_risk._knot_process, static_argnums=(5, 6, 7))(
+    (knots, m_k, p_k, a_k, k_k), ok = jax.jit(_risk._knot_process, static_argnums=(5, 6, 7))(
         tank, vel, dur, zero, zeros, (10, 6), 101, "mean")
-    (m_f, p_f, _), ok_f = jax.jit(_risk.grid_process, static_argnums=(5, 6, 7))(
+    (m_f, p_f, _, k_f), ok_f = jax.jit(_risk.grid_process, static_argnums=(5, 6, 7))(
         tank, vel, dur, zero, zeros, (10, 4), 1201, "mean")
     assert int(ok) == int(ok_f) == 0
     times = jnp.linspace(0.0, float(jnp.sum(dur)), 1201)
@@ -223,6 +223,12 @@ def test_knot_interpolation_follows_the_fine_grid_and_stays_positive(tank, paper
     # of the covariance is not).
     eig = np.linalg.eigvalsh(np.asarray(p_i))
     assert np.all(eig[:, 0] >= -1e-12 * eig[:, -1])
+    # The third cumulants, in units of the standard deviations (the largest 0.37 here).
+    k_i = np.asarray(_nodes.interpolate_cumulants(knots, p_k, k_k, p_i, times))
+    def skew(k, sd):
+        return k / (sd[:, :, None, None] * sd[:, None, :, None] * sd[:, None, None, :])
+    err = np.abs(skew(k_i, sd_i) - skew(np.asarray(k_f), sd_f))[late]
+    assert np.max(err) < 0.03
 
 
 def test_nodes_gather_where_the_mean_path_meets_the_obstacle(tank, paper):
@@ -231,7 +237,7 @@ def test_nodes_gather_where_the_mean_path_meets_the_obstacle(tank, paper):
     from uncertainty_jax._obstacles import cast_obstacles
 
     vel, dur = jnp.asarray(paper.velocities), jnp.asarray(paper.durations)
-    (knots, m_k, p_k, a_k), _ = jax.jit(_risk._knot_process, static_argnums=(5, 6, 7))(
+    (knots, m_k, p_k, a_k, *_), _ = jax.jit(_risk._knot_process, static_argnums=(5, 6, 7))(
         tank, vel, dur, jnp.zeros(6), jnp.zeros((6, 6)), (10, 6), 101, "mean")
     total = float(jnp.sum(dur))
     for ob, window in ((WALL, (15.0, 20.0)), (TIP, (4.0, 14.0))):

@@ -44,8 +44,10 @@ RESOLVED = 1e-6    # below this P(outside), the per-time estimators use the exit
 _TWO_PI = 2.0 * math.pi
 
 
-def position_moments(mean, cov, reference, nu_r, jitter, about_mean=False):
-    """Mean (K, 4) and covariance (K, 4, 4) of ``(p, ṗ)`` in the global frame.
+def position_moments(mean, cov, reference, nu_r, jitter, about_mean=False, kappa=None):
+    """Mean (K, 4) and covariance (K, 4, 4) of ``(p, ṗ)`` in the global frame; with the
+    error's third central moments ``kappa`` (K, 6, 6, 6) (``about_mean`` only), also
+    the third cumulants of ``(p, ṗ)`` (K, 4, 4, 4) (:func:`position_cumulants`).
 
     The position ``p = r + J(ψ_r) e_xy`` is linear in the local error. The velocity
     ``ṗ = J(ψ_r) R(ψ_e)(ν_r + ν_e)_xy`` is linearised: about the reference, ``e₀ = 0``
@@ -83,9 +85,41 @@ def position_moments(mean, cov, reference, nu_r, jitter, about_mean=False):
         m = jnp.concatenate([reference[:, :2] + mv(h[:, :2], mean), mv(rot, vel)], -1)
     else:
         m = jnp.concatenate([reference[:, :2], mv(rot, vel)], -1) + mv(h, mean)
-    p = mm(mm(h, cov), mt(h))
+    hs = mm(h, cov)
+    p = mm(hs, mt(h))
     p = 0.5 * (p + jnp.swapaxes(p, -1, -2)) + jitter * jnp.eye(4, dtype=p.dtype)
-    return m, p
+    if kappa is None:
+        return m, p
+    curv = jnp.concatenate([jnp.zeros_like(hess), mm(rot, hess.reshape(
+        hess.shape[0], 2, 36)).reshape(hess.shape)], 1)  # (K, 4, 6, 6): ∂²(p, ṗ)/∂e²
+    return m, p, position_cumulants(h, hs, curv, kappa)
+
+
+def contract3(h, k):
+    """``h ⊗ h ⊗ h κ``: each index of the third-order tensor ``k`` (..., n, n, n)
+    carried by ``h`` (..., r, n), (..., r, r, r); as broadcast-reduces (``_linalg``)."""
+    k = jnp.sum(h[..., :, :, None, None] * k[..., None, :, :, :], axis=-3)  # [a, j, l]
+    k = jnp.sum(h[..., None, :, :, None] * k[..., :, None, :, :], axis=-2)  # [a, b, l]
+    return jnp.sum(h[..., None, None, :, :] * k[..., :, :, None, :], axis=-1)
+
+
+def position_cumulants(h, hs, curv, kappa):
+    """Third cumulants of ``y = (p, ṗ)`` (K, 4, 4, 4), from those of the error,
+    ``κ = E[xxx]`` (K, 6, 6, 6), ``x = e₀ − μ``, to the order the moments carry them.
+
+    With ``y ≈ y(μ) + h x + ½ xᵀ Cₐ x`` (``h`` (K, 4, 6) the Jacobian, ``Cₐ`` (K, 4, 6, 6)
+    the Hessian of component ``a``, nonzero for the velocity's rows) and ``x`` Gaussian
+    at second order (``Σ``; ``hs = hΣ``),
+
+        κ_y[a, b, c] = (h ⊗ h ⊗ h κ)_abc + T_c,ab + T_b,ac + T_a,bc,   T_c = (hΣ) C_c (hΣ)ᵀ,
+
+    the second part the skewness that the velocity's curvature in the heading error
+    makes of a Gaussian spread (``cum(hₐx, h_b x, ½ xᵀC_c x)``), the first what the
+    drift's curvature has made of it along the plan (:mod:`._extended`).
+    """
+    u = jnp.sum(hs[:, None, :, :, None] * curv[:, :, None, :, :], axis=-2)  # [c, a, j]
+    t = jnp.sum(u[:, :, :, None, :] * hs[:, None, None, :, :], axis=-1)  # [c, a, b]
+    return contract3(h, kappa) + jnp.moveaxis(t, 1, 3) + jnp.swapaxes(t, 1, 2) + t
 
 
 def velocity_slope(mean, rate, reference, nu_r):
@@ -101,13 +135,23 @@ def velocity_slope(mean, rate, reference, nu_r):
     return mv(rot, turn + mv(jac, rate))
 
 
-def log_crossing_rate(m, p, a, u, n, length, kappa):
+def log_crossing_rate(m, p, a, u, n, length, kappa, k3=None):
     """log of the Rice intensity of crossings of one edge, per time: (K,).
 
     ``m`` (K, 4), ``p`` (K, 4, 4): moments of ``(p, ṗ)``; the edge: start ``a`` (2,),
     direction ``u`` and normal ``n`` ((2,) or per time (K, 2)), ``length``; ``kappa``
     (K,) = ±1, the counted sign of ``ṡ = n·ṗ``; or (K, D), several directions at once,
     sharing the conditioning and the nodes, for a result (K, D).
+
+    With the third cumulants ``k3`` (K, 4, 4, 4) of ``(p, ṗ)``, the joint law of
+    ``x = (s, τ, ṡ)`` is the one-term Edgeworth series about the Gaussian,
+
+        f(x) = φ_C(x − μ) (1 + ⅙ κ̃_abc He_abc(w)),   w = L⁻¹(x − μ),            (R2)
+
+    ``L`` the Cholesky factor of ``C`` (the conditioning below), ``κ̃`` the whitened
+    third cumulants and ``He_abc(w) = w_a w_b w_c − w_a δ_bc − w_b δ_ac − w_c δ_ab``
+    (O. E. Barndorff-Nielsen & D. R. Cox, *Asymptotic Techniques for Use in
+    Statistics*, 1989, ch. 6); see :func:`_skew_factor` for how it enters.
     """
     u, n = jnp.broadcast_to(u, m[:, :2].shape), jnp.broadcast_to(n, m[:, :2].shape)
     zeros = jnp.zeros_like(n)
@@ -144,7 +188,94 @@ def log_crossing_rate(m, p, a, u, n, length, kappa):
         log_density, log_mass = log_density[:, None], log_mass[:, None]
     log_e = jnp.log(sd) + log_h(kappa[..., None] * md / sd)
     log_avg = jax.scipy.special.logsumexp(log_e + jnp.log(w), axis=-1)
+    if k3 is not None:
+        linv = _whitening(vs, gain, c2, vt, vd)
+        skew = contract3(linv, contract3(rows, k3))
+        sign = kappa[..., None]
+        t = sign * md / sd
+        if kappa.ndim == 2:
+            zeta_, w1 = zeta[:, None], (-mu[:, 0] / jnp.sqrt(vs))[:, None, None]
+            skew = skew[:, None]
+        else:
+            zeta_, w1 = zeta, (-mu[:, 0] / jnp.sqrt(vs))[:, None]
+        r = _skew_ratio(skew, w1, zeta_, sign, t)
+        share = jax.nn.softmax(log_e + jnp.log(w), axis=-1)
+        return log_density + log_mass + log_avg + _skew_factor(jnp.sum(share * r, -1))
     return log_density + log_mass + log_avg
+
+
+#: The Edgeworth factor of a rate at which :func:`_skew_factor` turns from ``1 + r`` to
+#: its positive continuation.
+SKEW_FLOOR = 0.1
+
+#: Largest magnitude of a whitened third cumulant (a skewness) that (R2) takes: beyond
+#: it the one-term series has no meaning (and a degenerate conditional law, whose
+#: variance is at its floor, would make it overflow).
+MAX_SKEW = 2.0
+
+
+def _whitening(vs, gain, c2, vt, vd):
+    """``L⁻¹`` (K, 3, 3) of the conditioning in :func:`log_crossing_rate`:
+    ``w₁ = (s − μ_s)/σ_s``, ``w₂`` the standardised ``τ`` given ``s``, ``w₃`` that of
+    ``ṡ`` given ``(s, τ)``, each linear in ``x − μ``."""
+    zero = jnp.zeros_like(vs)
+    st, sd = jnp.sqrt(vt), jnp.sqrt(vd)
+    beta = c2[:, 0, 1] / vt
+    g_t, g_d = gain[:, 0], gain[:, 1]
+    return jnp.stack([jnp.stack([1.0 / jnp.sqrt(vs), zero, zero], -1),
+                      jnp.stack([-g_t / st, 1.0 / st, zero], -1),
+                      jnp.stack([(beta * g_t - g_d) / sd, -beta / sd, 1.0 / sd], -1)], -2)
+
+
+def _skew_ratio(skew, w1, zeta, sign, t):
+    """``E[(σṡ)⁺ ⅙ κ̃·He(w)] / E[(σṡ)⁺]`` at each node of the span, given ``s = 0``
+    and ``τ`` (:func:`log_crossing_rate`, (R2)): ``w = (w₁, ζ, σv)`` with ``σ`` the
+    counted sign and ``v`` the counted velocity's standardised deviation, so that the
+    correction is a cubic ``A₀ + A₁v + A₂v² + A₃v³`` in ``v`` and its weighted means
+    are closed: with ``M₀ = tΦ(t) + φ(t)`` (``t`` the counted velocity's standardised
+    conditional mean), ``E[(t + v)⁺ vⁿ]/M₀`` is ``1, Φ/M₀, 1 + φ/M₀, 3Φ/M₀ − tφ/M₀``."""
+    k = jnp.clip(skew, -MAX_SKEW, MAX_SKEW)
+    k111, k112, k122, k222 = k[..., 0, 0, 0], k[..., 0, 0, 1], k[..., 0, 1, 1], k[..., 1, 1, 1]
+    k113, k123, k223 = k[..., 0, 0, 2], k[..., 0, 1, 2], k[..., 1, 1, 2]
+    k133, k233, k333 = k[..., 0, 2, 2], k[..., 1, 2, 2], k[..., 2, 2, 2]
+    b1 = k111 + k122 + k133
+    b2 = k112 + k222 + k233
+    b3 = k113 + k223 + k333
+    k111, k112, k122, k222, k113, k123, k223, k133, k233, k333, b1, b2, b3 = (
+        x[..., None] for x in (k111, k112, k122, k222, k113, k123, k223, k133, k233,
+                               k333, b1, b2, b3))
+    aaa = w1**3 * k111 + 3 * w1**2 * zeta * k112 + 3 * w1 * zeta**2 * k122 + zeta**3 * k222
+    aa3 = w1**2 * k113 + 2 * w1 * zeta * k123 + zeta**2 * k223
+    a33 = w1 * k133 + zeta * k233
+    a0 = aaa - 3 * (b1 * w1 + b2 * zeta)
+    a1 = 3 * sign * (aa3 - b3)
+    a2 = 3 * a33
+    a3 = sign * k333
+    log_m0 = log_h(t)
+    ratio_cdf = jnp.exp(log_ndtr(t) - log_m0)
+    ratio_pdf = jnp.exp(-0.5 * t**2 - 0.5 * math.log(_TWO_PI) - log_m0)
+    return (a0 + a1 * ratio_cdf + a2 * (1.0 + ratio_pdf)
+            + a3 * (3.0 * ratio_cdf - t * ratio_pdf)) / 6.0
+
+
+def _skew_factor(r):
+    """log of the Edgeworth factor ``1 + r`` of a crossing rate (:func:`log_crossing_rate`,
+    ``r`` its mean correction over the span), kept positive and within the series'
+    reach: ``1 + r`` for ``SKEW_FLOOR − 1 <= r <= 1``, continued below by
+    ``f₀ e^{(r − r₀)/f₀}`` (``r₀ = SKEW_FLOOR − 1``, ``f₀ = SKEW_FLOOR``: towards 0) and
+    above by ``2 + log r`` (slowly), both with matching slopes.
+
+    Deep in a tail the one-term series is not accurate pointwise: where the mean path
+    runs about 3σ from an edge's line (the fidelity benchmark's tight box) it makes the
+    rate negative at some instants and too large at others, and only their sum over
+    the encounter is right (the crossings of a line add up to the change of
+    ``P(s > 0)``, which the series keeps). A rate cannot be negative in log space; the
+    floor close to 0 takes as little from that balance as it can."""
+    low, high = r < SKEW_FLOOR - 1.0, r > 1.0
+    r_high = jnp.where(high, r, 1.0)
+    r_mid = jnp.where(low | high, 0.0, r)
+    return jnp.where(low, math.log(SKEW_FLOOR) + (r - SKEW_FLOOR + 1.0) / SKEW_FLOOR,
+                     jnp.where(high, jnp.log(2.0 + jnp.log(r_high)), jnp.log1p(r_mid)))
 
 
 def region_probability(m, p, vertices):
@@ -262,7 +393,7 @@ def side_machine(sign, clear, outside):
     return jax.lax.stop_gradient(side), mode
 
 
-def segment_terms(m, p, a, u, n, length):
+def segment_terms(m, p, a, u, n, length, k3=None):
     """The per-time inputs of :func:`segment_first_crossings`: ``(rates (K, 6), s_plus,
     s_minus (K,))``, the log Rice intensities of crossings through the wall and through
     its line before and after it, each in both directions (span ±, before ±, after ±),
@@ -275,7 +406,7 @@ def segment_terms(m, p, a, u, n, length):
     lengths = jnp.stack([length, reach, reach])
     kappas = jnp.broadcast_to(jnp.asarray([1.0, -1.0], dtype), (3, k, 2))
     rates = edge_rates(m, p, starts, jnp.broadcast_to(u, (3, k, 2)),
-                       jnp.broadcast_to(n, (3, k, 2)), lengths, kappas)  # (3, K, 2)
+                       jnp.broadcast_to(n, (3, k, 2)), lengths, kappas, k3)  # (3, K, 2)
     rates = jnp.moveaxis(rates, 0, 1).reshape(k, 6)  # span ±, before ±, after ±
     s_mean = jnp.sum((m[:, :2] - a) * n, -1)
     sigma = jnp.sqrt(jnp.sum(mv(p[:, :2, :2], n) * n, -1))
@@ -344,11 +475,11 @@ def segment_first_crossings(rates, s_plus, s_minus, weights):
     return jnp.logaddexp(log_r_plus + rates[:, 1], log_r_minus + rates[:, 0])
 
 
-def edge_rates(m, p, a, u, n, length, kappa):
+def edge_rates(m, p, a, u, n, length, kappa, k3=None):
     """:func:`log_crossing_rate` of several edges (leading axis), as one vmapped
     program: (E, K)."""
-    return jax.vmap(log_crossing_rate, in_axes=(None, None, 0, 0, 0, 0, 0))(
-        m, p, a, u, n, length, kappa)
+    return jax.vmap(log_crossing_rate, in_axes=(None, None, 0, 0, 0, 0, 0, None))(
+        m, p, a, u, n, length, kappa, k3)
 
 
 def wall_region(m, p, a, u, n, length):

@@ -90,16 +90,19 @@ class Estimator(abc.ABC):
     them along one plan. The default split keeps ``m`` and ``p`` as they are and does
     all the work per path."""
 
-    def __call__(self, m, p, weights, obstacles, log_failure):
+    def __call__(self, m, p, weights, obstacles, log_failure, k3=None):
         """``m`` (K, 4), ``p`` (K, 4, 4), ``weights`` (K,), ``obstacles`` (list of
-        :class:`Obstacle`), ``log_failure`` (static bool) → ()."""
+        :class:`Obstacle`), ``log_failure`` (static bool), ``k3`` (K, 4, 4, 4) the
+        third cumulants of ``(p, ṗ)`` or None (a Gaussian law) → ()."""
         groups = group_obstacles(obstacles)
-        return self.per_path(self.per_time(m, p, groups), self.at_start(m[:1], p[:1], groups),
-                             weights, groups, log_failure)
+        return self.per_path(self.per_time(m, p, groups, k3),
+                             self.at_start(m[:1], p[:1], groups), weights, groups,
+                             log_failure)
 
-    def per_time(self, m, p, groups):
-        """The instants' own terms, from ``m`` (K, 4), ``p`` (K, 4, 4) and the obstacles
-        as :func:`group_obstacles` gives them: a pytree of (K, ...) arrays."""
+    def per_time(self, m, p, groups, k3=None):
+        """The instants' own terms, from ``m`` (K, 4), ``p`` (K, 4, 4) (and the third
+        cumulants ``k3``, for the estimators that use them) and the obstacles as
+        :func:`group_obstacles` gives them: a pytree of (K, ...) arrays."""
         return m, p
 
     def at_start(self, m0, p0, groups):
@@ -129,13 +132,13 @@ class Crossings(Estimator):
     def __init__(self, poisson: bool = False):
         self.poisson = bool(poisson)
 
-    def per_time(self, m, p, groups):
+    def per_time(self, m, p, groups, k3=None):
         m_pos, p_pos = m[:, :2], p[:, :2, :2]
         walls, regions = groups
         out = {}
         if walls is not None:
             def wall(a, u, n, length):
-                rates, s_plus, s_minus = segment_terms(m, p, a, u, n, length)
+                rates, s_plus, s_minus = segment_terms(m, p, a, u, n, length, k3)
                 sign, clear, outside = side_inputs(m, p, a, u, n, length)
                 caps = [log_exit_bound(m_pos, p_pos, v)
                         for v in wall_squares(a, u, n, length)]
@@ -151,7 +154,7 @@ class Crossings(Estimator):
             k, e = m.shape[0], a.shape[0]
             rates = edge_rates(m, p, a, jnp.broadcast_to(u[:, None], (e, k, 2)),
                                jnp.broadcast_to(n[:, None], (e, k, 2)), length,
-                               -jnp.ones((e, k), m.dtype))  # (E, K)
+                               -jnp.ones((e, k), m.dtype), k3)  # (E, K)
             out["regions"] = (rates.T, log_beyond_lines(m_pos, p_pos, a, n))  # (K, E)
         return out
 

@@ -458,9 +458,10 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
     ok = checks[0][0] & checks[1][0]
     mean0 = jnp.where(ok, mean0, jnp.nan)
     cov0 = jnp.where(ok, cov0, jnp.nan)
-    means, covs, deltas, _, rates = scan_events(vehicle, trims, a0, d, velocities, sched,
-                                                mean0, cov0, statistical)
-    return sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, (deltas, rates)
+    means, covs, deltas, _, rates, kappas = scan_events(
+        vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistical)
+    return sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, (deltas, rates,
+                                                                              kappas)
 
 
 def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistical,
@@ -518,6 +519,10 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
             cov1 = cov1 + h1 * rate
             cov2 = cov2 + (h1 + h2) * transposed_sandwich(p2_t, rate)
             packed_rate = pack_sym(rate)
+            # κ at the pair's midpoint, for the position law's third cumulants: the
+            # first step's flow with the source there by the same rule.
+            half1 = 0.5 * h1 * src3
+            k_mid = flow3(p1_t, kappa + half1) + half1
             kappa = k_end
         else:
             # δ̇ = A(m)δ + c, split as the covariance is, with c at the pair's midpoint
@@ -525,6 +530,7 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
             # pair).
             c = curvature_drift(vehicle, trims, velocities, x2[0], m1, cov1, cov1)
             packed_rate = jnp.zeros((21,), m1.dtype)
+            k_mid = kappa
         def strang(delta, b_t, f):  # as the covariance: half the flow, B, half the flow
             half = mv(sched.g[f], c)
             return mv(sched.phi[f], mtv(b_t, mv(sched.phi[f], delta) + half)) + half
@@ -535,7 +541,8 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
         return (m2, cov2, corr), (jnp.stack([m1, m2]),
                                   jnp.stack([pack_sym(cov1), pack_sym(cov2)]),
                                   jnp.stack([dl1, dl2]),
-                                  jnp.stack([packed_rate, packed_rate]))
+                                  jnp.stack([packed_rate, packed_rate]),
+                                  jnp.stack([k_mid.reshape(-1), kappa.reshape(-1)]))
 
     xs = (sched.idx, sched.op_index, sched.h, sched.jump)
     events = sched.h.shape[0]
@@ -545,13 +552,14 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
     xs = jax.tree.map(lambda v: v.reshape((-1, 2) + v.shape[1:]), xs)
     if delta0 is None:
         delta0 = jnp.zeros((CORRECTION_SIZE,), mean0.dtype)
-    (_, _, corr_end), (means, covs, deltas, rates) = jax.lax.scan(
+    (_, _, corr_end), (means, covs, deltas, rates, kappas) = jax.lax.scan(
         pair, (mean0, cov0, delta0), xs)
+    kappas = kappas.reshape((-1, 6, 6, 6))[:events]
     means = means.reshape((-1, 6))[:events]
     covs = covs.reshape((-1, covs.shape[-1]))[:events]
     deltas = deltas.reshape((-1, 6))[:events]
     rates = rates.reshape((-1, rates.shape[-1]))[:events]
-    return means, covs, deltas, corr_end, rates
+    return means, covs, deltas, corr_end, rates, kappas
 
 
 def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarings,
@@ -564,17 +572,19 @@ def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarin
     linearisation of :func:`mean_step`).
 
     **Returns:** ``(mean (K, 6), cov (K, 6, 6), reference (K, 3), idx (K,),
-    result ())``, ``result`` a :class:`RESULTS` code;
+    kappa (K, 6, 6, 6), result ())``, ``result`` a :class:`RESULTS` code;
     ``idx`` is the maneuver of each time (left limits on boundaries, as in
-    :func:`propagate`).
+    :func:`propagate`), ``kappa`` the third central moments (zero for ``statistical``,
+    which carries none).
     """
-    sched, _, checks, late, mean0, cov0, means, covs, (deltas, _) = _run(
+    sched, _, checks, late, mean0, cov0, means, covs, (deltas, _, kappas) = _run(
         vehicle, velocities, durations, num_times, mean0, cov0, squarings, statistical)
     mean = jnp.concatenate([mean0[None], (means + deltas)[sched.place]])
     cov = jnp.concatenate([cov0[None], unpack_sym(covs[sched.place], 6)])
+    kappa = jnp.concatenate([jnp.zeros((1, 6, 6, 6), mean.dtype), kappas[sched.place]])
     reference = reference_at(velocities, durations, sched.out_idx, sched.grid)
-    return mean, cov, reference, sched.out_idx, result_code(*checks, *late,
-                                                            *moment_checks(mean, cov))
+    return mean, cov, reference, sched.out_idx, kappa, result_code(
+        *checks, *late, *moment_checks(mean, cov))
 
 
 def knot_moments(vehicle, velocities, durations, num_steps, mean0, cov0, squarings,
@@ -589,8 +599,9 @@ def knot_moments(vehicle, velocities, durations, num_steps, mean0, cov0, squarin
     mean's rate to first order, the drift ``F(ē)``, from the left and from the right of
     each knot (they differ at maneuver ends, where the state jumps and the dynamics
     change): ``((mean, idx, rate) left, rate right)``, for the velocity's slopes in
-    :mod:`._nodes`."""
-    sched, (_, _, _, trims), checks, late, mean0, cov0, means, covs, (deltas, _) = _run(
+    :mod:`._nodes`; ``kappa`` (E, 6, 6, 6) the third central moments (zero for
+    ``statistical``), returned before ``result``."""
+    sched, (_, _, _, trims), checks, late, mean0, cov0, means, covs, (deltas, _, kappas) = _run(
         vehicle, velocities, durations, num_steps, mean0, cov0, squarings, statistical)
     # Every event but the last, which is the plan's end a second time (the last
     # maneuver's end, after the grid's last time).
@@ -610,8 +621,9 @@ def knot_moments(vehicle, velocities, durations, num_steps, mean0, cov0, squarin
 
     rate = jax.vmap(drift)(idx, mean)
     rate_left = jax.vmap(drift)(idx_left, mean_left)
+    kappa = jnp.concatenate([jnp.zeros((1, 6, 6, 6), mean.dtype), kappas[:-1]])
     return times, mean, cov, reference, idx, ((mean_left, idx_left, rate_left), rate), \
-        result_code(*checks, *late, *moment_checks(mean, cov))
+        kappa, result_code(*checks, *late, *moment_checks(mean, cov))
 
 
 def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, squarings,
@@ -625,7 +637,7 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
 
     **Returns:** ``(mean (K, 6), cov (K, 6, 6), reference (K, 3), result ())``.
     """
-    sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, (deltas, rates) = _run(
+    sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, (deltas, rates, _) = _run(
         vehicle, velocities, durations, num_steps, mean0, cov0, squarings, statistical)
     num = durations.shape[0]
     ends = jnp.cumsum(durations)

@@ -116,8 +116,9 @@ def step_tables(vehicle, velocities, durations, *, steps, squarings, checks_trim
 
 def sequence_moments(vehicle, tables, velocities, seq, mean0, cov0, linearization):
     """One sequence ``seq`` (M,) of trim indices: the moments at the ``M·n + 1`` step
-    ends, ``(mean, cov, reference, nu_r, weights, result)``, with the reference velocity
-    at each time (left limits at boundaries) and the trapezoid weights."""
+    ends, ``(mean, cov, reference, nu_r, weights, kappa, result)``, with the reference
+    velocity at each time (left limits at boundaries), the trapezoid weights and the
+    third central moments (None about the reference, which carries none)."""
     num, n = seq.shape[0], tables.arcs.shape[1]
     vel = velocities[seq]
     idx = jnp.repeat(jnp.arange(num), n)              # maneuver of each step
@@ -137,6 +138,7 @@ def sequence_moments(vehicle, tables, velocities, seq, mean0, cov0, linearizatio
             return (m, cov), (m, cov)
 
         _, (means, covs) = jax.lax.scan(step, (mean0, cov0), (trim_of, jump, idx))
+        kappa = None
     else:
         # With an odd n, an inert step after each maneuver (its jump moved onto it), so
         # that the extended step's pairs stay within maneuvers, as in tree_pass.
@@ -153,11 +155,12 @@ def sequence_moments(vehicle, tables, velocities, seq, mean0, cov0, linearizatio
                              jnp.concatenate([idx[:1], idx]), None, tables.phi_half,
                              tables.q_half, tables.g_half, jumps, jnp.asarray(idle), jnp.asarray(True),
                              tables.phi_sub, tables.g_sub)
-        means, covs, deltas, _, _ = scan_events(vehicle, tables.trims.at(seq), tables.a0[seq],
-                                          tables.d[seq], vel, sched, mean0, cov0,
-                                          linearization == "sigma")
+        means, covs, deltas, _, _, kappas = scan_events(
+            vehicle, tables.trims.at(seq), tables.a0[seq], tables.d[seq], vel, sched, mean0,
+            cov0, linearization == "sigma")
         keep = np.flatnonzero(real)
         means, covs = means[keep] + deltas[keep], unpack_sym(covs[keep], 6)
+        kappa = jnp.concatenate([jnp.zeros((1, 6, 6, 6), mean0.dtype), kappas[keep]])
         if pad:  # the jumps followed the inert steps: the kept states are before them
             jump = jnp.zeros_like(jump)
     # The scans' states are after each step's jump; a maneuver's last grid time is its
@@ -177,7 +180,7 @@ def sequence_moments(vehicle, tables, velocities, seq, mean0, cov0, linearizatio
         checks = checks + [moment_checks(mean, cov)[0]]
     else:
         checks = checks + list(moment_checks(mean, cov))
-    return mean, cov, reference, nu_r, weights, result_code(*checks)
+    return mean, cov, reference, nu_r, weights, kappa, result_code(*checks)
 
 
 _BLOCK = 64  # sequences per block of the compiled loop, as in _risk._pass_rows
@@ -192,10 +195,11 @@ def library_pass(vehicle, tables, velocities, seq, mean0, cov0, obstacles, *, es
     maneuver placed by its encounters, maneuver by maneuver as :func:`tree_pass` does."""
     if nodes is None:
         def one(s):
-            mean, cov, reference, nu_r, weights, result = sequence_moments(
+            mean, cov, reference, nu_r, weights, kappa, result = sequence_moments(
                 vehicle, tables, velocities, s, mean0, cov0, linearization)
             risk = risk_on_grid(mean, cov, reference, nu_r, weights, obstacles, estimator,
-                                log_failure, about_mean=linearization != "reference")
+                                log_failure, about_mean=linearization != "reference",
+                                kappa=kappa if linearization == "mean" else None)
             return jnp.where(result == RESULTS.successful, risk, jnp.nan)
 
         return _rows(one, seq)
@@ -289,8 +293,9 @@ def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
     """One maneuver of trim ``trim`` from the state at its start (after the transition
     jump): the moments after each of its ``n`` steps, ``(mean (n, 6), cov (n, 6, 6))``
     (the mean with its correction ``δ``), the reference poses (n, 3), and the state at
-    its end ``(mean, cov, [δ, κ])`` before any jump: the steps of :func:`sequence_moments`
-    for one maneuver."""
+    its end ``(mean, cov, [δ, κ])`` before any jump, and the third central moments after
+    each step (n, 6, 6, 6) (None about the reference): the steps of
+    :func:`sequence_moments` for one maneuver."""
     n = tables.arcs.shape[1]
     if linearization == "reference":
         def step(carry, _):
@@ -301,6 +306,7 @@ def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
 
         (m_end, c_end), (means, covs) = jax.lax.scan(step, (mean, cov), None, length=n)
         end = (m_end, c_end, delta)
+        kappas = None
     else:
         zeros = jnp.zeros((n,), jnp.int32)
         sched = GridSchedule(zeros, jnp.full((n,), trim), jnp.full((n,), tables.h[trim]),
@@ -309,7 +315,7 @@ def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
                              tables.q_half, tables.g_half, jnp.zeros((1, 6), mean.dtype),
                              jnp.asarray(tables.h.shape[0]), jnp.asarray(True),
                              tables.phi_sub, tables.g_sub)
-        means, packed, deltas, corr_end, _ = scan_events(
+        means, packed, deltas, corr_end, _, kappas = scan_events(
             vehicle, tables.trims.at(trim[None]), tables.a0[trim][None],
             tables.d[trim][None], velocities[trim][None], sched, mean, cov,
             linearization == "sigma", delta0=delta)
@@ -317,7 +323,7 @@ def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
         end = (means[-1], covs[-1], corr_end)
         means = means + deltas
     reference = compose(pose, tables.arcs[trim])
-    return means, covs, reference, end
+    return means, covs, reference, end, kappas
 
 
 #: Prefixes per call of the compiled program of one maneuver (:func:`_pieces`): every
@@ -341,19 +347,26 @@ def _piece(vehicle, tables, velocities, groups, l, prev_l, m, c, dl, pose, *, es
     about_mean = linearization != "reference"
     jitter = jnp.finfo(m.dtype).eps ** 1.5
     m = m.at[:3].add(velocities[prev_l] - velocities[l])  # the jump (44) into it
-    means, covs, reference, end = maneuver_piece(vehicle, tables, velocities, l, m, c, dl,
-                                                 pose, linearization)
+    means, covs, reference, end, kappas = maneuver_piece(vehicle, tables, velocities, l, m,
+                                                         c, dl, pose, linearization)
     means = jnp.concatenate([(m + dl[:6])[None], means])
     covs = jnp.concatenate([c[None], covs])
     reference = jnp.concatenate([pose[None], reference])
     nu_r = jnp.broadcast_to(velocities[l], reference.shape)
-    mp, pp = position_moments(means, covs, reference, nu_r, jitter, about_mean)
+    k3 = ()  # the third cumulants of (p, ṗ), with the "mean" linearisation's moments
+    if linearization == "mean":
+        kappas = jnp.concatenate([dl[6:].reshape(1, 6, 6, 6), kappas])
+        mp, pp, k3 = position_moments(means, covs, reference, nu_r, jitter, about_mean,
+                                      kappas)
+        k3 = (k3,)
+    else:
+        mp, pp = position_moments(means, covs, reference, nu_r, jitter, about_mean)
     finite = (jnp.all(jnp.isfinite(means))
               & jnp.all(jnp.isfinite(jnp.diagonal(covs, axis1=-2, axis2=-1))))
     heading = jnp.all(jnp.abs(means[:, 5]) < MAX_HEADING_ERROR)
     start = est.at_start(mp[:1], pp[:1], groups)
     if nodes is None:
-        terms = est.per_time(mp, pp, groups)
+        terms = est.per_time(mp, pp, groups, *k3)
     else:
         knots = tables.h[l] * jnp.arange(means.shape[0], dtype=m.dtype)
         if about_mean:  # one maneuver: the same from either side at every knot
@@ -363,8 +376,8 @@ def _piece(vehicle, tables, velocities, groups, l, prev_l, m, c, dl, pose, *, es
             accel = jnp.stack([accel, accel], 1)
         else:
             accel = secant_slopes(knots, mp[:, 2:])
-        mn, pn, weights = nodes_process(knots, mp, pp, accel, groups, nodes)
-        terms = (est.per_time(mn, pn, groups), weights)
+        mn, pn, weights, *k3 = nodes_process(knots, mp, pp, accel, groups, nodes, *k3)
+        terms = (est.per_time(mn, pn, groups, *k3), weights)
     return (*end, reference[-1]), terms, start, finite, heading
 
 

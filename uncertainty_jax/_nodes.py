@@ -218,10 +218,30 @@ def place(knots, m, p, accel, groups, num_nodes):
     return t.at[0].set(0.0).at[-1].set(total)
 
 
-def nodes_process(knots, m, p, accel, groups, num_nodes):
+def nodes_process(knots, m, p, accel, groups, num_nodes, k3=None):
     """The position process on ``num_nodes`` nodes placed by :func:`place`, with their
-    trapezoid weights: ``(m (K, 4), p (K, 4, 4), weights (K,))``."""
+    trapezoid weights: ``(m (K, 4), p (K, 4, 4), weights (K,))``; given the third
+    cumulants at the knots ``k3`` (E, 4, 4, 4), also theirs at the nodes
+    (:func:`interpolate_cumulants`)."""
     t = place(knots, m, p, accel, groups, num_nodes)
     mn, pn = interpolate(knots, m, p, accel, t)
-    return mn, pn, trapezoid(t)
+    if k3 is None:
+        return mn, pn, trapezoid(t)
+    return mn, pn, trapezoid(t), interpolate_cumulants(knots, p, k3, pn, t)
+
+
+def interpolate_cumulants(knots, p, k3, p_t, t):
+    """Third cumulants (K, 4, 4, 4) at times ``t`` (K,): standardised by the standard
+    deviations at the knots (``p`` (E, 4, 4), ``k3`` (E, 4, 4, 4)), interpolated
+    linearly, and scaled by those at the times (``p_t`` (K, 4, 4)). The standardised
+    cumulants (skewnesses) vary slowly where the cumulants themselves grow from zero
+    with the spread."""
+    i, s, _ = _interval(knots, t)
+    sd = jnp.sqrt(jnp.diagonal(p, axis1=-2, axis2=-1))
+    scale = sd[:, :, None, None] * sd[:, None, :, None] * sd[:, None, None, :]
+    z = k3 / scale
+    w = s[:, None, None, None]
+    z_t = z[i] * (1 - w) + z[i + 1] * w
+    sd_t = jnp.sqrt(jnp.diagonal(p_t, axis1=-2, axis2=-1))
+    return z_t * sd_t[:, :, None, None] * sd_t[:, None, :, None] * sd_t[:, None, None, :]
 

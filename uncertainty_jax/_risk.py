@@ -35,11 +35,15 @@ from ._jit import jit
 
 
 def risk_on_grid(mean, cov, reference, nu_r, weights, obstacles, estimator, log_failure,
-                 about_mean=False):
-    """One plan's P_pass (or log(1 − P_pass)) from its moments on the time grid."""
+                 about_mean=False, kappa=None):
+    """One plan's P_pass (or log(1 − P_pass)) from its moments on the time grid (and
+    the error's third central moments ``kappa``, for the Edgeworth law of the rates)."""
     jitter = jnp.finfo(mean.dtype).eps ** 1.5
-    m, p = position_moments(mean, cov, reference, nu_r, jitter, about_mean)
-    return ESTIMATORS[estimator](m, p, weights, obstacles, log_failure)
+    if kappa is None:
+        m, p = position_moments(mean, cov, reference, nu_r, jitter, about_mean)
+        return ESTIMATORS[estimator](m, p, weights, obstacles, log_failure)
+    m, p, k3 = position_moments(mean, cov, reference, nu_r, jitter, about_mean, kappa)
+    return ESTIMATORS[estimator](m, p, weights, obstacles, log_failure, k3)
 
 
 def _grid_inputs(velocities, durations, num_times):
@@ -59,15 +63,17 @@ _BLOCK = 64  # plans per block of the forward pass (see _pass_rows)
 
 def grid_process(vehicle, velocities, durations, mean0, cov0, squarings, num_times,
                   linearization):
-    """One plan's Gaussian position process on the even risk grid: ``((m (K, 4), p (K, 4,
-    4), weights (K,)), result ())`` (:func:`._crossings.position_moments` of the
-    moments)."""
+    """One plan's position process on the even risk grid: ``((m (K, 4), p (K, 4, 4),
+    weights (K,)[, k3 (K, 4, 4, 4)]), result ())`` (:func:`._crossings.position_moments`
+    of the moments; ``k3``, the third cumulants, with ``linearization="mean"``, whose
+    moments carry them)."""
     times, nu_r, weights = _grid_inputs(velocities, durations, num_times)
     about_mean = linearization != "reference"
+    kappa = None
     if about_mean:
-        mean, cov, reference, idx, result = grid_moments(vehicle, velocities, durations,
-                                                         num_times, mean0, cov0, squarings[1],
-                                                         linearization == "sigma")
+        mean, cov, reference, idx, kappa, result = grid_moments(
+            vehicle, velocities, durations, num_times, mean0, cov0, squarings[1],
+            linearization == "sigma")
         nu_r = velocities[idx]  # the maneuvers the moments were stepped in
     else:
         moments = propagate_one(vehicle, velocities, durations, times, mean0, cov0,
@@ -75,22 +81,25 @@ def grid_process(vehicle, velocities, durations, mean0, cov0, squarings, num_tim
         mean, cov, reference, result = moments.mean, moments.cov, moments.reference, \
             moments.result
     jitter = jnp.finfo(mean.dtype).eps ** 1.5
-    m, p = position_moments(mean, cov, reference, nu_r, jitter, about_mean)
-    return (m, p, weights), result
+    if linearization != "mean":
+        m, p = position_moments(mean, cov, reference, nu_r, jitter, about_mean)
+        return (m, p, weights), result
+    m, p, k3 = position_moments(mean, cov, reference, nu_r, jitter, about_mean, kappa)
+    return (m, p, weights, k3), result
 
 
 def _knot_process(vehicle, velocities, durations, mean0, cov0, squarings, num_steps,
                   linearization):
     """One plan's position process at the knots of :mod:`._nodes` (the even grid of
     ``num_steps`` times merged with the maneuver ends): ``((times (E,), m (E, 4),
-    p (E, 4, 4), slope (E, 2, 2)), result ())``, ``slope`` the velocity mean's rate of
-    change from the left and from the right of each knot
+    p (E, 4, 4), slope (E, 2, 2)[, k3 (E, 4, 4, 4)]), result ())``, ``slope`` the
+    velocity mean's rate of change from the left and from the right of each knot
     (:func:`._crossings.velocity_slope` of the drift, about the mean; about the
     reference the knot intervals' secants, so that the velocity is interpolated
-    linearly there)."""
+    linearly there); ``k3`` the third cumulants, as in :func:`grid_process`."""
     about_mean = linearization != "reference"
     if about_mean:
-        times, mean, cov, reference, idx, limits, result = knot_moments(
+        times, mean, cov, reference, idx, limits, kappa, result = knot_moments(
             vehicle, velocities, durations, num_steps, mean0, cov0, squarings[1],
             linearization == "sigma")
     else:
@@ -104,7 +113,11 @@ def _knot_process(vehicle, velocities, durations, mean0, cov0, squarings, num_st
         idx = jnp.clip(jnp.searchsorted(jnp.cumsum(durations), times, side="left",
                                         method="compare_all"), 0, durations.shape[0] - 1)
     jitter = jnp.finfo(mean.dtype).eps ** 1.5
-    m, p = position_moments(mean, cov, reference, velocities[idx], jitter, about_mean)
+    if linearization == "mean":
+        m, p, k3 = position_moments(mean, cov, reference, velocities[idx], jitter,
+                                    about_mean, kappa)
+    else:
+        m, p = position_moments(mean, cov, reference, velocities[idx], jitter, about_mean)
     if about_mean:
         (mean_left, idx_left, rate_left), rate = limits
         slope = jnp.stack([velocity_slope(mean_left, rate_left, reference,
@@ -112,6 +125,8 @@ def _knot_process(vehicle, velocities, durations, mean0, cov0, squarings, num_st
                            velocity_slope(mean, rate, reference, velocities[idx])], 1)
     else:
         slope = secant_slopes(times, m[:, 2:])
+    if linearization == "mean":
+        return (times, m, p, slope, k3), result
     return (times, m, p, slope), result
 
 
@@ -125,10 +140,11 @@ def _estimate(parts, obstacles, placement, num_times, estimator, log_failure):
     """The obstacles' part: the estimator on the grid, or on nodes placed among the
     knots by the encounters (:func:`._nodes.nodes_process`)."""
     if placement == "uniform":
-        m, p, weights = parts
+        m, p, weights, *k3 = parts
     else:
-        m, p, weights = nodes_process(*parts, group_obstacles(obstacles), num_times)
-    return ESTIMATORS[estimator](m, p, weights, obstacles, log_failure)
+        m, p, weights, *k3 = nodes_process(*parts[:4], group_obstacles(obstacles),
+                                           num_times, *parts[4:])
+    return ESTIMATORS[estimator](m, p, weights, obstacles, log_failure, *k3)
 
 
 def _pass_one(vehicle, velocities, durations, mean0, cov0, obstacles, squarings, num_times,
