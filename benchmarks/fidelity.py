@@ -6,7 +6,10 @@ The truth is ``results/reference_fidelity_mc.json`` (``fidelity_mc.py``: 40 000 
 per plan, stochastic Heun at dt = 0.01 s). Three P_pass columns separate the errors:
 
 - ``paper``: Rice on the paper's moments (linearised about the reference);
-- ``default``: Rice on the extended moments (what ``pass_probability`` returns);
+- ``default``: Rice on the extended moments (what ``pass_probability`` returns), whose
+  rates take the position's third cumulants (the Edgeworth law);
+- ``Gaussian law``: the same moments and instants with the rates of a Gaussian law
+  (the default before 2026-12-21), from the library's internals;
 - ``MC moments``: Rice on the Monte Carlo *sample* moments, so that ``MC moments − MC``
   is the estimator's own error and ``default − MC moments`` the error of the moments.
 
@@ -30,6 +33,23 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from _common import environment, write_json  # noqa: E402
 from _fidelity_scenarios import PLANS, make_vehicle, scenarios, to_library  # noqa: E402
+
+
+def gaussian_law(vehicle, plan, obstacles):
+    """The default's P_pass with the Gaussian law of the rates: the same knots, instants
+    and moments, without the third cumulants."""
+    import jax.numpy as jnp
+
+    from uncertainty_jax import _risk
+    from uncertainty_jax._obstacles import cast_obstacles
+    from uncertainty_jax._nodes import DEFAULT_NODES, DEFAULT_STEPS
+
+    vel, dur = jnp.asarray(plan.velocities), jnp.asarray(plan.durations)
+    parts, result = _risk._knot_process(vehicle, vel, dur, jnp.zeros(6), jnp.zeros((6, 6)),
+                                        (12, 12), DEFAULT_STEPS, "mean")
+    assert int(result) == 0
+    return float(_risk._estimate(parts[:4], cast_obstacles(obstacles, vel.dtype), "adaptive",
+                                 DEFAULT_NODES["adaptive"], "rice", False))
 
 
 class _SampleMoments:
@@ -99,6 +119,7 @@ def main(argv=None):
                "paper": float(uj.pass_probability(vehicle, plan, lib,
                                                   linearization="reference")),
                "default": float(uj.pass_probability(vehicle, plan, lib)),
+               "gaussian_law": gaussian_law(vehicle, plan, lib),
                "mc_moments": float(uj.pass_probability_from_moments(sample, plan, lib)),
                "mc": t["pass"], "mc_se": t["se"]}
         row["ok"] = bool(abs(row["default"] - row["mc"]) <= 0.01
@@ -107,6 +128,7 @@ def main(argv=None):
         if pname not in moments:
             moments[pname] = moment_errors(uj, vehicle, plan, pm)
         print(f"{name:38s} paper {row['paper']:.4f} default {row['default']:.4f} "
+              f"Gaussian law {row['gaussian_law']:.4f} "
               f"MC-moments {row['mc_moments']:.4f} | MC {row['mc']:.4f} ± {row['mc_se']:.4f}"
               f" | default − MC {row['default'] - row['mc']:+.4f}", flush=True)
     for pname, err in moments.items():

@@ -1,4 +1,4 @@
-"""The Gaussian position process of a plan, and its crossings of obstacle edges.
+"""The position process of a plan, and its crossings of obstacle edges.
 
 The linearised model makes the vehicle's global position a Gaussian process
 ``p(t) = r(t) + J(ψ_r) e_xy(t)`` (23), and, because the position rows of (25) carry no
@@ -15,7 +15,14 @@ moments ``ē₀, Σ₀`` (:func:`position_moments`). This module holds what the 
 - :func:`log_crossing_rate`: Rice's intensity of crossings of an edge within its span,
   in a counted direction (S. O. Rice, *Mathematical analysis of random noise*, Bell Syst.
   Tech. J. 23-24, 1944-45; H. Cramér & M. R. Leadbetter, *Stationary and Related
-  Stochastic Processes*, 1967, ch. 10, for the non-stationary form);
+  Stochastic Processes*, 1967, ch. 10, for the non-stationary form); with the
+  ``"mean"`` moments, under the one-term Edgeworth law that their third cumulants give
+  (:func:`position_cumulants`). In a tight turn the vehicle lags its reference more
+  often than it leads it (``cos ψ_e < 1``), so the position's law is skewed (skewnesses
+  of 0.4 at the turn's entry on the fidelity benchmark's 0.35 rad/s plan), and a
+  Gaussian law's rates were 17 % short of the paths' own crossings of a box inside
+  the turn, fed the paths' exact mean and covariance (``benchmarks/README.md``,
+  ``fidelity_tails.py``); under the series, with the propagated cumulants, within 2 %;
 - :func:`segment_first_crossings`: a wall's first touches, from a balance of the
   touched paths on either side of its line;
 - :func:`region_probability`, :func:`log_exit_bound` (:func:`log_beyond_lines`): the
@@ -35,7 +42,8 @@ from jax.scipy.special import log_ndtr
 
 from ._linalg import mm, mt, mv
 from ._nonlinear import local_velocity
-from ._special import leggauss01, log_h, log_ndtr_diff, ndtr, ndtri_clipped
+from ._special import (leggauss01, log_h, log_ndtr_diff, ndtr, ndtr_over_h,
+                       ndtri_clipped)
 
 TAU_NODES = 4      # Gauss-Legendre nodes over the edge span (in probability space)
 CHORD_NODES = 12   # Gauss-Legendre nodes per piece of a region's whitened extent
@@ -189,8 +197,7 @@ def log_crossing_rate(m, p, a, u, n, length, kappa, k3=None):
     log_e = jnp.log(sd) + log_h(kappa[..., None] * md / sd)
     log_avg = jax.scipy.special.logsumexp(log_e + jnp.log(w), axis=-1)
     if k3 is not None:
-        linv = _whitening(vs, gain, c2, vt, vd)
-        skew = contract3(linv, contract3(rows, k3))
+        skew = contract3(mm(_whitening(vs, gain, c2, vt, vd), rows), k3)
         sign = kappa[..., None]
         t = sign * md / sd
         if kappa.ndim == 2:
@@ -251,9 +258,8 @@ def _skew_ratio(skew, w1, zeta, sign, t):
     a1 = 3 * sign * (aa3 - b3)
     a2 = 3 * a33
     a3 = sign * k333
-    log_m0 = log_h(t)
-    ratio_cdf = jnp.exp(log_ndtr(t) - log_m0)
-    ratio_pdf = jnp.exp(-0.5 * t**2 - 0.5 * math.log(_TWO_PI) - log_m0)
+    ratio_cdf = ndtr_over_h(t)
+    ratio_pdf = 1.0 - t * ratio_cdf  # φ/M₀, from M₀ = tΦ + φ
     return (a0 + a1 * ratio_cdf + a2 * (1.0 + ratio_pdf)
             + a3 * (3.0 * ratio_cdf - t * ratio_pdf)) / 6.0
 

@@ -442,7 +442,11 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
     The moments are those of :func:`propagate` with the same ``linearization``:
     ``"mean"`` (default) linearises the nonlinear closed loop about its mean path
     (:mod:`uncertainty_jax._extended`), which follows the real vehicle in turns;
-    ``"reference"`` is the paper's closed form about the reference (Table I).
+    ``"reference"`` is the paper's closed form about the reference (Table I). The
+    ``"mean"`` moments carry third central moments, and with them the crossing rates
+    are those of the one-term Edgeworth series of the position's law, skewed in turns
+    (:func:`._crossings.log_crossing_rate`, (R2)); the other two carry none, and their
+    law is Gaussian.
 
     **Arguments:**
 
@@ -576,7 +580,9 @@ def pass_probability_from_moments(moments, plan: Plan, obstacles, *, estimator="
     ``linspace(0, plan duration, K)``, K >= 3. ``linearization`` says about which point
     the velocity over ground ``J(ψ)ν`` is linearised: the mean error (``"mean"``, right
     for sample moments and for the extended propagation) or the reference
-    (``"reference"``, the paper's model).
+    (``"reference"``, the paper's model). Moments without third cumulants: the law of
+    the crossing rates is Gaussian here (:func:`pass_probability`'s default takes the
+    third cumulants its moments carry).
     """
     obstacles = check_obstacles(obstacles)
     check_estimator(estimator)

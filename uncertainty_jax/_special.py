@@ -59,6 +59,21 @@ def log_h(z):
     return jnp.where(z > -8.0, direct, asym)
 
 
+def ndtr_over_h(z):
+    """``Φ(z) / E[(X + z)⁺]`` for X ~ N(0, 1), i.e. ``Φ/(φ + zΦ)``, with the branches of
+    :func:`log_h` (the same ``Φ(z)`` and ``φ(z)`` above −8, which a compiled program
+    computes once for both; below, the ratio of the two asymptotic series,
+    ``|z| (1 − z⁻² + 3z⁻⁴ − 15z⁻⁶)/(1 − 3z⁻² + 15z⁻⁴ − 105z⁻⁶)``)."""
+    zd = jnp.maximum(z, -8.0)
+    cdf = ndtr(zd)
+    direct = cdf / (jnp.exp(-0.5 * zd**2) / _SQRT_2PI + zd * cdf)
+    za = jnp.minimum(z, -8.0)
+    iz2 = 1.0 / za**2
+    num = 1.0 - iz2 * (1.0 - 3.0 * iz2 * (1.0 - 5.0 * iz2))
+    den = 1.0 - 3.0 * iz2 * (1.0 - 5.0 * iz2 * (1.0 - 7.0 * iz2))
+    return jnp.where(z > -8.0, direct, -za * num / den)
+
+
 @jax.custom_jvp
 def ndtri_clipped(p):
     """Φ⁻¹(p) with ``p`` clipped into the open unit interval (finite at 0 and 1).
