@@ -170,3 +170,20 @@ def test_the_tight_box_against_the_nonlinear_monte_carlo():
     assert default == pytest.approx(edgeworth, abs=1e-9)
     assert gauss - truth["pass"] > 2 * truth["se"]
     assert abs(edgeworth - truth["pass"]) < 0.002
+
+
+def test_ndtr_over_h_against_scipy():
+    """``Φ(z)/(φ(z) + zΦ(z))`` against scipy's scaled complementary error function,
+    ``Φ/φ = √(π/2) erfcx(−z/√2)`` (accurate in the lower tail), across the switch to
+    the asymptotic series at −8 (whose truncation is 6·10⁻⁵ relative there)."""
+    from scipy.special import erfcx
+
+    from uncertainty_jax._special import ndtr_over_h
+
+    z = np.concatenate([np.linspace(-30.0, 8.0, 381), [-8.0 - 1e-9, -8.0 + 1e-9]])
+    ratio = np.sqrt(np.pi / 2) * erfcx(-z / np.sqrt(2))
+    want = 1.0 / (1.0 / ratio + z)
+    np.testing.assert_allclose(np.asarray(ndtr_over_h(jnp.asarray(z))), want, rtol=1e-4)
+    far = z < -20  # the series converges as z⁻⁸
+    np.testing.assert_allclose(np.asarray(ndtr_over_h(jnp.asarray(z[far]))), want[far],
+                               rtol=1e-7)
