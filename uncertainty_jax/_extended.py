@@ -467,9 +467,12 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
 def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistical,
                 delta0=None):
     """The mean path, covariance and correction ``δ`` after every event of ``sched``
-    (after its jump, if any): (E, 6), (E, 21) packed, (E, 6), and the correction state
+    (after its jump, if any): (E, 6), (E, 21) packed, (E, 6), the correction state
     at the end, ``[δ, κ]`` (CORRECTION_SIZE,), from ``delta0`` (zero by default) at the
-    start. ``trims``, ``a0``, ``d``,
+    start, the closure's covariance rates (E, 21) packed, and the third central moments
+    ``κ`` after every event (E, 6, 6, 6) (at a pair's midpoint by the pair's rule over
+    its first step; zero for ``statistical``), which the risk's Edgeworth law takes
+    (:func:`._crossings.position_cumulants`). ``trims``, ``a0``, ``d``,
     ``velocities`` are per maneuver (``sched.idx`` indexes them); ``sched.op_index``
     indexes the operator tables ``sched.phi``, ``sched.q``, ``sched.g``, whose row
     ``sched.idle`` is a step of zero length. Any schedule of this form serves: a plan's
