@@ -15,7 +15,11 @@ the nonlinear closed loop (:func:`uncertainty_jax.simulate`, dt = 0.01 s, output
 - ``gauss_numpy``: the same Gaussian integral by an independent numpy quadrature
   (40 Gauss–Legendre nodes over the span), as a check of the library's 4 nodes;
 - ``edgeworth``: ``gauss_numpy`` with its density of ``s`` at the edge corrected by the
-  one-term Edgeworth series, ``1 + γ/6 He₃(z)``, with the sample skewness ``γ`` of ``s``.
+  one-term Edgeworth series, ``1 + γ/6 He₃(z)``, with the sample skewness ``γ`` of ``s``;
+- ``library``, ``library_gauss``: the library's own rates on its own default moments
+  (not the paths'), on the paths' output times: with the Edgeworth law of the joint
+  ``(s, τ, ṡ)`` and the third cumulants its moments carry (what ``pass_probability``
+  integrates), and with the Gaussian law.
 
 ``mc − gauss`` is the part of the estimator's error that better moments cannot remove; where
 ``kernel`` follows ``mc``, that part is the position law's non-Gaussian tails.
@@ -63,8 +67,38 @@ def simulate(vehicle, plan, samples, chunk, seed):
     return times, np.concatenate(poses)
 
 
+def library_process(vehicle, plan, num_times):
+    """The default moments' position process on the paths' output times: ``(m, p,
+    weights, k3)`` (``_risk.grid_process``)."""
+    import jax.numpy as jnp
+
+    from uncertainty_jax import _risk
+
+    parts, result = _risk.grid_process(vehicle, jnp.asarray(plan.velocities),
+                                       jnp.asarray(plan.durations), jnp.zeros(6),
+                                       jnp.zeros((6, 6)), (12, 12), num_times, "mean")
+    assert int(result) == 0
+    return parts
+
+
+def library_counts(parts, a, u, n, length):
+    """``library`` and ``library_gauss`` of one edge (module docstring)."""
+    import jax.numpy as jnp
+
+    from uncertainty_jax._crossings import log_crossing_rate
+
+    m, p, weights, k3 = parts
+    kappa = -jnp.ones(m.shape[:1], m.dtype)
+    out = {}
+    for key, k in (("library", k3), ("library_gauss", None)):
+        rate = jnp.exp(log_crossing_rate(m, p, jnp.asarray(a), jnp.asarray(u), jnp.asarray(n),
+                                         length, kappa, k))
+        out[key] = float(jnp.sum(weights * rate))
+    return out
+
+
 def edge_counts(times, pos, a, u, n, length):
-    """The five counts of inward crossings of one edge (module docstring)."""
+    """The first five counts of inward crossings of one edge (module docstring)."""
     import jax.numpy as jnp
     from scipy.stats import norm
 
@@ -154,7 +188,9 @@ def main(argv=None):
         times, pos = simulate(make_vehicle(vname), plan, args.samples, args.chunk, 300 + seed)
         ob = to_library(obs)[0]
         a, u, n, length = (np.asarray(x) for x in edges(ob))
-        rows = [edge_counts(times, pos, a[j], u[j], n[j], float(length[j]))
+        parts = library_process(make_vehicle(vname), plan, len(times))
+        rows = [{**edge_counts(times, pos, a[j], u[j], n[j], float(length[j])),
+                 **library_counts(parts, a[j], u[j], n[j], float(length[j]))}
                 for j in range(len(length))]
         total = {key: float(sum(r[key] for r in rows)) for key in rows[0]}
         hit = 1.0 - float(np.mean(np.asarray(polyline_hits(pos, [ob]))))

@@ -156,6 +156,10 @@ def test_fidelity_tails_benchmark_quick(tmp_path):
     # Rice's integrand from the paths follows their counted crossings (same paths).
     assert abs(total["kernel"] - total["mc"]) <= 0.3 * total["mc"] + 1e-3
     assert 0.0 < total["mc"] < 0.1 and 0.9 < row["mc_pass"] < 1.0
+    # The library's own rates: the Edgeworth law raises them on the tight box (its
+    # Gaussian law's were 17 % short at 4·10⁴ paths), and follows the count.
+    assert total["library"] > 1.1 * total["library_gauss"]
+    assert abs(total["library"] - total["mc"]) <= 0.3 * total["mc"] + 1e-3
 
 
 @pytest.mark.slow

@@ -56,10 +56,12 @@ def test_tunes_the_paper_plan_to_a_local_optimum(tank, paper):
                    constraints=[NonlinearConstraint(
                        jax.jit(constraints), -np.inf, 0.0,
                        jac=jax.jit(jax.jacrev(constraints)))],
-                   options={"maxiter": 1000, "xtol": 1e-10})
+                   options={"maxiter": 1000, "xtol": 1e-10, "initial_tr_radius": 0.1})
     # Only a feasible end point is a counterexample: after 100 iterations trust-constr
     # stopped infeasible (its end 0.6 m from the goal, 0.2 m allowed), which made the
-    # comparison void.
+    # comparison void; with the Edgeworth law of the rates (2026-12-21) and its default
+    # first radius (1) it stopped after 1000 iterations 0.385 infeasible, with 0.1
+    # feasible at 9.62 s (the tuned plan: 8.94 s; SLSQP from it stays there).
     assert res.constr_violation <= 1e-6, res.constr_violation
     assert res.x.reshape(3, 3)[:, 2].sum() >= float(tuned.total_duration) * (1 - 2e-3)
 

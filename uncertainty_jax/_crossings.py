@@ -268,19 +268,24 @@ def _skew_factor(r):
     """log of the Edgeworth factor ``1 + r`` of a crossing rate (:func:`log_crossing_rate`,
     ``r`` its mean correction over the span), kept positive and within the series'
     reach: ``1 + r`` for ``SKEW_FLOOR − 1 <= r <= 1``, continued below by
-    ``f₀ e^{(r − r₀)/f₀}`` (``r₀ = SKEW_FLOOR − 1``, ``f₀ = SKEW_FLOOR``: towards 0) and
-    above by ``2 + log r`` (slowly), both with matching slopes.
+    ``f₀²/(f₀ + r₀ − r)`` (``r₀ = SKEW_FLOOR − 1``, ``f₀ = SKEW_FLOOR``: towards 0 as
+    ``1/|r|``) and above by ``2 + log r``, both with matching slopes.
 
     Deep in a tail the one-term series is not accurate pointwise: where the mean path
     runs about 3σ from an edge's line (the fidelity benchmark's tight box) it makes the
     rate negative at some instants and too large at others, and only their sum over
     the encounter is right (the crossings of a line add up to the change of
     ``P(s > 0)``, which the series keeps). A rate cannot be negative in log space; the
-    floor close to 0 takes as little from that balance as it can."""
+    floor close to 0 takes as little from that balance as it can. Far out (tens of σ,
+    where ``log_failure`` still reads the rates) ``r`` grows as the cube of the
+    distance; the continuations change the log-rate only by ``log |r|`` there, so that
+    the Gaussian tail's ``−z²/2`` still leads (an exponential continuation below,
+    ``f₀ e^{(r − r₀)/f₀}``, would put ``−10|r|``, a cubic, into the log-rate)."""
     low, high = r < SKEW_FLOOR - 1.0, r > 1.0
+    r_low = jnp.where(low, r, SKEW_FLOOR - 1.0)
     r_high = jnp.where(high, r, 1.0)
     r_mid = jnp.where(low | high, 0.0, r)
-    return jnp.where(low, math.log(SKEW_FLOOR) + (r - SKEW_FLOOR + 1.0) / SKEW_FLOOR,
+    return jnp.where(low, 2.0 * math.log(SKEW_FLOOR) - jnp.log(2.0 * SKEW_FLOOR - 1.0 - r_low),
                      jnp.where(high, jnp.log(2.0 + jnp.log(r_high)), jnp.log1p(r_mid)))
 
 
