@@ -149,14 +149,22 @@ def main(argv=None):
     fns = {lin: (lambda lin=lin: uj.pass_probability(vehicle, plans, obstacles,
                                                      linearization=lin))
            for lin in ("reference", "mean")}
+    # The default when the fidelity issue was filed (its cost target: the default at
+    # most 1.5× this): the paper's linearisation on 301 even times.
+    fns["reference, 301 even times"] = lambda: uj.pass_probability(
+        vehicle, plans, obstacles, linearization="reference", placement="uniform",
+        num_times=301)
     fns["propagate final time"] = lambda: uj.propagate(vehicle, plans,
                                                        dur.sum(-1, keepdims=True)).cov
     med = interleaved(fns, 2 if args.quick else args.repeat)
     cost = {"plans": n, "obstacles": 2, "median_s": med,
-            "mean_over_reference": med["mean"] / med["reference"]}
+            "mean_over_reference": med["mean"] / med["reference"],
+            "mean_over_filed_default": med["mean"] / med["reference, 301 even times"]}
     print(f"pass_probability, {n} plans, 2 obstacles: reference {med['reference'] * 1e6 / n:.0f}"
           f" µs/plan, mean {med['mean'] * 1e6 / n:.0f} µs/plan "
-          f"(ratio {cost['mean_over_reference']:.2f}); final-time propagate "
+          f"(ratio {cost['mean_over_reference']:.2f}); reference on 301 even times "
+          f"{med['reference, 301 even times'] * 1e6 / n:.0f} µs/plan (the default over it "
+          f"{cost['mean_over_filed_default']:.2f}); final-time propagate "
           f"{med['propagate final time'] * 1e6 / n:.1f} µs/plan", flush=True)
     write_json(args.out, {"environment": environment(np.float64),
                           "mc_samples": truth["samples"], "rows": rows, "moments": moments,

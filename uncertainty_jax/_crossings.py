@@ -413,11 +413,15 @@ def segment_terms(m, p, a, u, n, length, k3=None):
     dtype = m.dtype
     reach = 1e6 * (length + 1.0)
     # The wall, and the line before and after it; both directions at once.
+    # The three share their line (``n``, ``u``) and so the conditioning on ``s = 0``
+    # and the whitened cumulants: vmapped over the starts and lengths alone, those are
+    # computed once (the estimator 764 against 826 µs/plan, 256 plans, a wall and a
+    # triangle, where the wall's three each had their own).
     starts = jnp.stack([a, a - reach * u, a + length * u])
     lengths = jnp.stack([length, reach, reach])
-    kappas = jnp.broadcast_to(jnp.asarray([1.0, -1.0], dtype), (3, k, 2))
-    rates = edge_rates(m, p, starts, jnp.broadcast_to(u, (3, k, 2)),
-                       jnp.broadcast_to(n, (3, k, 2)), lengths, kappas, k3)  # (3, K, 2)
+    kappas = jnp.broadcast_to(jnp.asarray([1.0, -1.0], dtype), (k, 2))
+    rates = jax.vmap(log_crossing_rate, in_axes=(None, None, 0, None, None, 0, None, None))(
+        m, p, starts, u, n, lengths, kappas, k3)  # (3, K, 2)
     rates = jnp.moveaxis(rates, 0, 1).reshape(k, 6)  # span ±, before ±, after ±
     s_mean = jnp.sum((m[:, :2] - a) * n, -1)
     sigma = jnp.sqrt(jnp.sum(mv(p[:, :2, :2], n) * n, -1))

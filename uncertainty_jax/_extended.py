@@ -58,18 +58,29 @@ progress (``cos ψ_e < 1``), by about ``½ u_r Σ_ψψ`` per second before the f
   was ±6.7 % off at alternate knots 0.5 s apart, and P_pass of a wall alongside its turn
   0.012 low. The moments at every knot are used, by the interpolation of ``_nodes``.)
 - the correction ``δ``, split the same way (``δ ← Φ½B(Φ½δ + G½c) + G½c``), with
-  ``c = ½ tr(∂²F Σ)`` by central differences (:func:`curvature_drift`) once per pair of
-  steps, at the point between them (the midpoint rule over the pair); in the partial
+  ``c = ½ tr(∂²F Σ)`` once per pair of steps, at the point between them (the midpoint
+  rule over the pair): about the mean, from the closure's ``c`` at its group's middle
+  to first order in the mean and the covariance (``c + Dᵀ Δμ + ½ H : ΔΣ``); under
+  ``"sigma"``, by central differences there (:func:`curvature_drift`); in the partial
   step at the step's midpoint, with the mean of its two covariances;
-- the closure, once per pair of steps at the point between them, about ``μ = m + δ``
-  (``δ`` at the pair's start; in the steps, the Jacobian too; extrapolating ``δ`` to
-  the midpoint by its last rate measured no different) with that point's covariance: ``c`` and ``D = ∂c/∂μ`` (the
-  same differences of the Jacobian, forward mode), the Hessian by central differences
-  at one standard deviation along each state (:func:`drift_hessian`); ``κ`` carried by
-  the pair's flow with its source by the trapezoid rule, and the covariance's source
-  ``DΣ + G`` (+ transposes) by the midpoint rule, carried to the pair's end by the
-  second step's flow (:func:`scan_events`); in the partial step to a requested time,
-  the covariance's source at its pair's rate, and ``κ`` left as it is.
+- the closure, once per group of ``GROUP`` steps at its middle event, about
+  ``μ = m + δ`` (``δ`` at the group's start; in the steps, the Jacobian too;
+  extrapolating ``δ`` to the midpoint by its last rate measured no different) with
+  that point's covariance: ``c`` and ``D = ∂c/∂μ`` (central differences of the drift
+  along a Cholesky factor of ``Σ``, :func:`curvature_drift`, and of its Jacobian,
+  forward mode), the Hessian by central differences at one standard deviation along
+  each state (:func:`drift_hessian`); ``κ`` carried by each step's flow with that
+  source by the trapezoid rule, and the covariance's source ``DΣ + G`` (+ transposes)
+  by the midpoint rule, carried to the later events by their steps' flows
+  (:func:`scan_events`); in the partial step to a requested time, the covariance's
+  source at its group's rate, and ``κ`` left as it is. Once per four steps (once per
+  two before 2026-12-24; :data:`GROUP`) the propagation takes 0.73 of the time (755
+  against 1038 µs/plan, 256 plans at 101 steps, this 2-core CPU). P_pass moved by at
+  most 10⁻⁴ on the fidelity benchmark's thirteen scenarios, and the moments' errors
+  against its Monte Carlo by at most 0.01 percentage points; against the ODEs, ``κ``
+  at the paper plan's turn entry is 7.2 % (of its largest entry) off at 0.25 s steps
+  and 2.0 % at 0.125 s (2.7 % at 0.25 s in pairs), and the covariance's error at
+  coarse steps is 2.6 times that of pairs (tests).
 
 All are second order in ``h``: on plan (48) with 0.1 s steps the cross-track std is
 within 3·10⁻⁴ (relative) of ``solve_ivp`` on the ODEs above, 4·10⁻⁵ at 0.05 s (tests).
@@ -175,7 +186,7 @@ def grid_schedule(a0, w, velocities, durations, num_times, squarings):
     # boundaries (each at most once per maneuver).
     lengths = jnp.zeros((4, num), dtype).at[_SPACING].set(spacing)
     lengths = lengths.at[jnp.where(kind > 0, kind, 4), idx].set(h, mode="drop")
-    # One more row of zero length: the inert step that pads the events to pairs.
+    # One more row of zero length: the inert step that pads the events to groups.
     lengths = jnp.append(lengths.reshape(-1), 0.0)
     phi_h, g_h, q_h, phi_s, g_s, ok_ops = step_operators(
         jnp.concatenate([jnp.tile(a0, (4, 1, 1)), a0[:1]]), w, lengths, squarings)
@@ -346,6 +357,13 @@ def drift_hessian(vehicle, trims, velocities, j, mid, cov):
 #: ``δ`` (6) and the third central moments ``κ`` (6·6·6, flattened).
 CORRECTION_SIZE = 6 + 216
 
+#: Steps per evaluation of the closure in :func:`scan_events` (even): the closure's
+#: terms (the drift's Hessian, the curvature drift's slope, the third moments' source)
+#: are taken at the middle event of each group of this many steps, and ``c`` of the
+#: mean's correction at each pair's from them (see the module docstring for what four
+#: instead of two cost in accuracy and saved in time).
+GROUP = 4
+
 
 def flow3(p_t, k):
     """``κ ← P ⊗ P ⊗ P κ`` (each index of the third moments carried by the flow ``P``),
@@ -465,20 +483,22 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
 
 
 def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistical,
-                delta0=None):
+                delta0=None, group=None):
     """The mean path, covariance and correction ``δ`` after every event of ``sched``
     (after its jump, if any): (E, 6), (E, 21) packed, (E, 6), the correction state
     at the end, ``[δ, κ]`` (CORRECTION_SIZE,), from ``delta0`` (zero by default) at the
     start, the closure's covariance rates (E, 21) packed, and the third central moments
-    ``κ`` after every event (E, 6, 6, 6) (at a pair's midpoint by the pair's rule over
-    its first step; zero for ``statistical``), which the risk's Edgeworth law takes
+    ``κ`` after every event (E, 6, 6, 6) (zero for ``statistical``), which the risk's
+    Edgeworth law takes
     (:func:`._crossings.position_cumulants`). ``trims``, ``a0``, ``d``,
     ``velocities`` are per maneuver (``sched.idx`` indexes them); ``sched.op_index``
     indexes the operator tables ``sched.phi``, ``sched.q``, ``sched.g``, whose row
     ``sched.idle`` is a step of zero length. Any schedule of this form serves: a plan's
     (:func:`grid_schedule`) or a maneuver library's, built from operators computed once
-    per trim (:mod:`._library_risk`)."""
+    per trim (:mod:`._library_risk`). ``group``: steps per closure (even; ``GROUP`` by
+    default)."""
     closure = not statistical
+    group = GROUP if group is None else group
 
     def one(carry, x):
         m, cov, dl = carry
@@ -494,69 +514,89 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
         new = new - jnp.where(jump, sched.jumps[j], 0.0)
         return (new, cov, dl), (new, cov, b_t, mm(mm(ph_t, b_t), ph_t))
 
-    def pair(carry, x):
-        # Two steps, each a Strang step (second order at every event, not only at the
-        # pair's end; see the module docstring), with the closure once per pair.
+    def group_step(carry, x):
+        # ``group`` steps, each a Strang step (second order at every event, not only at
+        # the group's end; see the module docstring), with the closure once per group,
+        # at its middle event (after ``group // 2`` steps).
         m, cov, corr = carry
         dl, kappa = corr[:6], corr[6:].reshape(6, 6, 6)
-        x1, x2 = jax.tree.map(lambda v: v[0], x), jax.tree.map(lambda v: v[1], x)
         _, (ms, covs, bs, flows) = jax.lax.scan(one, (m, cov, dl), x)
-        (m1, m2), (cov1, cov2), (b1, b2), (p1_t, p2_t) = ms, covs, bs, flows
-        f1, f2, h1, h2 = x1[1], x2[1], x1[2], x2[2]
+        j, f, h = x[0], x[1], x[2]
+        mid = group // 2 - 1  # the middle event's row
+        lengths = jnp.cumsum(h)  # from the group's start to each event
         if closure:
-            # At the pair's midpoint, about the mean m + δ: the mean's curvature drift c
-            # and its slope (the cubic term), the drift's Hessian, the third moments'
-            # source; κ carried by the steps' flows with that source (midpoint), and the
-            # covariance's source from the cubic term and from κ (midpoint rule, carried
-            # to the pair's end by the second step's flow).
-            j2 = x2[0]
-            mu = m1 + dl
-            c, slope_t = curvature_and_slope(vehicle, trims, velocities, j2, mu, cov1)
-            hess = drift_hessian(vehicle, trims, velocities, j2, mu, cov1)
-            src3 = third_moment_source(hess, cov1)
-            half = 0.5 * (h1 + h2) * src3
-            k_end = flow3(mm(p1_t, p2_t), kappa + half) + half
-            g = third_moment_drift(hess, 0.5 * (kappa + k_end))
-            rate = mm(mt(slope_t), cov1) + g
+            # At the middle event, about the mean m + δ: the slope of the curvature
+            # drift (the cubic term), the drift's Hessian, the third moments' source;
+            # κ carried by each step's flow with that source (trapezoid rule per step),
+            # and the covariance's source from the cubic term and from κ (midpoint rule,
+            # carried to the later events by their steps' flows).
+            mu, cov_mu = ms[mid] + dl, covs[mid]
+            c_mu, slope_t = curvature_and_slope(vehicle, trims, velocities, j[mid + 1], mu,
+                                                cov_mu)
+            hess = drift_hessian(vehicle, trims, velocities, j[mid + 1], mu, covs[mid])
+            src3 = third_moment_source(hess, covs[mid])
+            k_now, k_out = kappa, []
+            for i in range(group):
+                half = 0.5 * h[i] * src3
+                k_now = flow3(flows[i], k_now + half) + half
+                k_out.append(k_now)
+            g = third_moment_drift(hess, 0.5 * (kappa + k_now))
+            rate = mm(mt(slope_t), covs[mid]) + g
             rate = rate + mt(rate)
-            cov1 = cov1 + h1 * rate
-            cov2 = cov2 + (h1 + h2) * transposed_sandwich(p2_t, rate)
+            source, out = rate, []
+            for i in range(group):
+                if i > mid:
+                    source = transposed_sandwich(flows[i], source)
+                out.append(covs[i] + lengths[i] * source)
+            covs = jnp.stack(out)
+            kappas_out = jnp.stack(k_out)
+            kappa = k_now
             packed_rate = pack_sym(rate)
-            # κ at the pair's midpoint, for the position law's third cumulants: the
-            # first step's flow with the source there by the same rule.
-            half1 = 0.5 * h1 * src3
-            k_mid = flow3(p1_t, kappa + half1) + half1
-            kappa = k_end
         else:
-            # δ̇ = A(m)δ + c, split as the covariance is, with c at the pair's midpoint
-            # (the midpoint rule over the two steps: second order, at one evaluation per
-            # pair).
-            c = curvature_drift(vehicle, trims, velocities, x2[0], m1, cov1, cov1)
-            packed_rate = jnp.zeros((21,), m1.dtype)
-            k_mid = kappa
-        def strang(delta, b_t, f):  # as the covariance: half the flow, B, half the flow
+            packed_rate = jnp.zeros((21,), m.dtype)
+            kappas_out = jnp.broadcast_to(kappa, (group, 6, 6, 6))
+
+        def strang(delta, b_t, f, c):  # as the covariance: half the flow, B, half the flow
             half = mv(sched.g[f], c)
             return mv(sched.phi[f], mtv(b_t, mv(sched.phi[f], delta) + half)) + half
 
-        dl1 = strang(dl, b1, f1)
-        dl2 = strang(dl1, b2, f2)
-        corr = jnp.concatenate([dl2, kappa.reshape(-1)])
-        return (m2, cov2, corr), (jnp.stack([m1, m2]),
-                                  jnp.stack([pack_sym(cov1), pack_sym(cov2)]),
-                                  jnp.stack([dl1, dl2]),
-                                  jnp.stack([packed_rate, packed_rate]),
-                                  jnp.stack([k_mid.reshape(-1), kappa.reshape(-1)]))
+        # δ̇ = A(m)δ + c, split as the covariance is, with c once per pair of steps at
+        # the point between them (the midpoint rule over the pair: second order, at one
+        # evaluation per pair), about the mean m + δ (δ at the pair's start) unless
+        # ``statistical``.
+        dls, dl_now = [], dl
+        for i in range(0, group, 2):
+            if closure:
+                # c at the pair's midpoint to first order from the group's middle, in
+                # the mean and the covariance: ``c = ½ tr(HΣ)`` with ``∂c/∂μ`` the
+                # slope above (the pairs' own differences of the drift were an eighth
+                # of the extended propagation's cost).
+                c = (c_mu + mtv(slope_t, ms[i] + dl_now - mu)
+                     + 0.5 * jnp.sum(hess * (covs[i] - cov_mu), axis=(-2, -1)))
+            else:
+                c = curvature_drift(vehicle, trims, velocities, j[i + 1], ms[i], covs[i],
+                                    covs[i])
+            for k in (i, i + 1):
+                dl_now = strang(dl_now, bs[k], f[k], c)
+                dls.append(dl_now)
+        corr = jnp.concatenate([dl_now, kappa.reshape(-1)])
+        return (ms[-1], covs[-1], corr), (ms, pack_sym(covs), jnp.stack(dls),
+                                          jnp.broadcast_to(packed_rate, (group, 21)),
+                                          kappas_out.reshape(group, -1))
 
     xs = (sched.idx, sched.op_index, sched.h, sched.jump)
     events = sched.h.shape[0]
-    if events % 2:  # pad with an inert step: zero length, no jump
-        xs = (jnp.append(xs[0], xs[0][-1]), jnp.append(xs[1], sched.idle),
-              jnp.append(xs[2], 0.0), jnp.append(xs[3], False))
-    xs = jax.tree.map(lambda v: v.reshape((-1, 2) + v.shape[1:]), xs)
+    pad = -events % group
+    if pad:  # pad with inert steps: zero length, no jump
+        xs = (jnp.concatenate([xs[0], jnp.repeat(xs[0][-1:], pad)]),
+              jnp.concatenate([xs[1], jnp.repeat(sched.idle[None], pad)]),
+              jnp.concatenate([xs[2], jnp.zeros((pad,), xs[2].dtype)]),
+              jnp.concatenate([xs[3], jnp.zeros((pad,), bool)]))
+    xs = jax.tree.map(lambda v: v.reshape((-1, group) + v.shape[1:]), xs)
     if delta0 is None:
         delta0 = jnp.zeros((CORRECTION_SIZE,), mean0.dtype)
     (_, _, corr_end), (means, covs, deltas, rates, kappas) = jax.lax.scan(
-        pair, (mean0, cov0, delta0), xs)
+        group_step, (mean0, cov0, delta0), xs)
     kappas = kappas.reshape((-1, 6, 6, 6))[:events]
     means = means.reshape((-1, 6))[:events]
     covs = covs.reshape((-1, covs.shape[-1]))[:events]
@@ -675,7 +715,7 @@ def moments_at(vehicle, velocities, durations, times, mean0, cov0, num_steps, sq
                                                          ca, cb))(idx, point, cov, cov_new)
     half = mv(g_h, c)  # Strang, as flow_cov: half a step, B, half a step
     dl = mv(phi_h, mtv(b_t, mv(phi_h, dl) + half)) + half
-    # The closure's covariance source over the partial step, at its pair's rate.
+    # The closure's covariance source over the partial step, at its group's rate.
     new, cov = new + dl, cov_new + h[:, None, None] * closure_rate
     # The heading check covers the whole internal grid, not only the requested times.
     finite, heading = moment_checks(new, cov)
