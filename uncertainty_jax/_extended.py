@@ -80,7 +80,11 @@ progress (``cos ψ_e < 1``), by about ``½ u_r Σ_ψψ`` per second before the f
   against its Monte Carlo by at most 0.01 percentage points; against the ODEs, ``κ``
   at the paper plan's turn entry is 7.2 % (of its largest entry) off at 0.25 s steps
   and 2.0 % at 0.125 s (2.7 % at 0.25 s in pairs), and the covariance's error at
-  coarse steps is 2.6 times that of pairs (tests).
+  coarse steps is 2.6 times that of pairs (tests). Where a fast loop's transient after
+  a maneuver end is about one step long, the closure sampled once per group misses it
+  by more: the Otter's wall (``pass_probability``'s ``num_steps``) at 501 knots, 0.1 s
+  apart, 0.8741 against 0.8712 in pairs and converged (1001 knots, both); at 101 knots
+  (the default) 0.8686 and 0.8685.
 
 All are second order in ``h``: on plan (48) with 0.1 s steps the cross-track std is
 within 3·10⁻⁴ (relative) of ``solve_ivp`` on the ODEs above, 4·10⁻⁵ at 0.05 s (tests).
