@@ -127,25 +127,19 @@ def test_position_cumulants_against_samples():
 
 
 def test_third_moments_at_the_knots_against_the_moment_odes():
-    """The extended propagation's κ after each event against solve_ivp on the moment
-    ODEs of ``_extended``, on the paper plan, at every knot, in units of the largest
-    entry: within 9 % at 0.25 s steps and 3 % at 0.125 s (7.2 % and 2.0 % measured,
-    the largest at the turn's entry, where κ grows fastest; the closure once per four
-    steps, see ``_extended.GROUP``)."""
+    """The extended propagation's κ after each event (the pair's end, and its midpoint
+    by the same rule) against solve_ivp on the moment ODEs of ``_extended``, on the
+    paper plan: the largest entry to 3 % of the largest, at every knot."""
     tank, plan = uj.towing_tank(), uj.paper_plan()
-    errors = []
-    for steps, tol in ((121, 0.09), (241, 0.03)):
-        out = knot_moments(tank, jnp.asarray(plan.velocities), jnp.asarray(plan.durations),
-                           steps, jnp.zeros(6), jnp.zeros((6, 6)), 12)
-        times, kappa = np.asarray(out[0]), np.asarray(out[6])
-        ref_m, ref_c, ref_k = ekf_ode_moments(tank, plan.velocities, plan.durations, times,
-                                              rtol=1e-8, atol=1e-12, third=True)
-        ref_k = ref_k.reshape(len(times), 6, 6, 6)
-        top = np.max(np.abs(ref_k))
-        assert top > 0
-        errors.append(np.max(np.abs(kappa[1:] - ref_k[1:])) / top)
-        assert errors[-1] < tol, (steps, errors[-1])
-    assert errors[1] < errors[0] / 2.5, errors  # converging (second order: 4)
+    out = knot_moments(tank, jnp.asarray(plan.velocities), jnp.asarray(plan.durations), 121,
+                       jnp.zeros(6), jnp.zeros((6, 6)), 12)
+    times, kappa = np.asarray(out[0]), np.asarray(out[6])
+    ref_m, ref_c, ref_k = ekf_ode_moments(tank, plan.velocities, plan.durations, times,
+                                          rtol=1e-8, atol=1e-12, third=True)
+    ref_k = ref_k.reshape(len(times), 6, 6, 6)
+    top = np.max(np.abs(ref_k))
+    assert top > 0
+    np.testing.assert_allclose(kappa[1:], ref_k[1:], atol=0.03 * top)
 
 
 def test_the_tight_box_against_the_nonlinear_monte_carlo():

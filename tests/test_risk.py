@@ -223,14 +223,12 @@ def test_knot_interpolation_follows_the_fine_grid_and_stays_positive(tank, paper
     # of the covariance is not).
     eig = np.linalg.eigvalsh(np.asarray(p_i))
     assert np.all(eig[:, 0] >= -1e-12 * eig[:, -1])
-    # The third cumulants, in units of the standard deviations (the largest 0.37 here):
-    # 0.037 off (0.0125 with the closure once per pair of steps, before 2026-12-24;
-    # ``_extended.GROUP``), most of it the knots' own error at the turn's entry.
+    # The third cumulants, in units of the standard deviations (the largest 0.37 here).
     k_i = np.asarray(_nodes.interpolate_cumulants(knots, p_k, k_k, p_i, times))
     def skew(k, sd):
         return k / (sd[:, :, None, None] * sd[:, None, :, None] * sd[:, None, None, :])
     err = np.abs(skew(k_i, sd_i) - skew(np.asarray(k_f), sd_f))[late]
-    assert np.max(err) < 0.045
+    assert np.max(err) < 0.03
 
 
 def test_nodes_gather_where_the_mean_path_meets_the_obstacle(tank, paper):

@@ -73,18 +73,14 @@ progress (``cos ψ_e < 1``), by about ``½ u_r Σ_ψψ`` per second before the f
   source by the trapezoid rule, and the covariance's source ``DΣ + G`` (+ transposes)
   by the midpoint rule, carried to the later events by their steps' flows
   (:func:`scan_events`); in the partial step to a requested time, the covariance's
-  source at its group's rate, and ``κ`` left as it is. Once per four steps (once per
-  two before 2026-12-24; :data:`GROUP`) the propagation takes 0.73 of the time (755
-  against 1038 µs/plan, 256 plans at 101 steps, this 2-core CPU). P_pass moved by at
-  most 10⁻⁴ on the fidelity benchmark's thirteen scenarios, and the moments' errors
-  against its Monte Carlo by at most 0.01 percentage points; against the ODEs, ``κ``
-  at the paper plan's turn entry is 7.2 % (of its largest entry) off at 0.25 s steps
-  and 2.0 % at 0.125 s (2.7 % at 0.25 s in pairs), and the covariance's error at
-  coarse steps is 2.6 times that of pairs (tests). Where a fast loop's transient after
-  a maneuver end is about one step long, the closure sampled once per group misses it
-  by more: the Otter's wall (``pass_probability``'s ``num_steps``) at 501 knots, 0.1 s
-  apart, 0.8741 against 0.8712 in pairs and converged (1001 knots, both); at 101 knots
-  (the default) 0.8686 and 0.8685.
+  source at its group's rate, and ``κ`` left as it is. The group is a pair
+  (:data:`GROUP`). Once per four steps was tried (2026-12-24): the propagation took 0.73
+  of the time (755 against 1038 µs/plan, 256 plans at 101 steps, this 2-core CPU) and
+  P_pass moved by at most 10⁻⁴ on the fidelity benchmark, but ``κ`` at the paper plan's
+  turn entry was 7.2 % (of its largest entry) off the ODEs' at 0.25 s steps against
+  2.7 % in pairs, and where a fast loop's transient after a maneuver end is about one
+  step long the closure sampled once per four steps missed it: the Otter's wall at 501
+  knots 0.8741 against 0.8712 in pairs and converged.
 
 All are second order in ``h``: on plan (48) with 0.1 s steps the cross-track std is
 within 3·10⁻⁴ (relative) of ``solve_ivp`` on the ODEs above, 4·10⁻⁵ at 0.05 s (tests).
@@ -364,9 +360,11 @@ CORRECTION_SIZE = 6 + 216
 #: Steps per evaluation of the closure in :func:`scan_events` (even): the closure's
 #: terms (the drift's Hessian, the curvature drift's slope, the third moments' source)
 #: are taken at the middle event of each group of this many steps, and ``c`` of the
-#: mean's correction at each pair's from them (see the module docstring for what four
-#: instead of two cost in accuracy and saved in time).
-GROUP = 4
+#: mean's correction at each pair's from them. Four was tried (2026-12-24, see the
+#: module docstring) and not kept. The maneuver library pads each maneuver's steps to
+#: an even number so that groups stay within maneuvers (``_library_risk``): a larger
+#: group needs that padding to follow.
+GROUP = 2
 
 
 def flow3(p_t, k):
@@ -487,7 +485,7 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
 
 
 def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistical,
-                delta0=None, group=None):
+                delta0=None):
     """The mean path, covariance and correction ``δ`` after every event of ``sched``
     (after its jump, if any): (E, 6), (E, 21) packed, (E, 6), the correction state
     at the end, ``[δ, κ]`` (CORRECTION_SIZE,), from ``delta0`` (zero by default) at the
@@ -499,10 +497,9 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
     indexes the operator tables ``sched.phi``, ``sched.q``, ``sched.g``, whose row
     ``sched.idle`` is a step of zero length. Any schedule of this form serves: a plan's
     (:func:`grid_schedule`) or a maneuver library's, built from operators computed once
-    per trim (:mod:`._library_risk`). ``group``: steps per closure (even; ``GROUP`` by
-    default)."""
+    per trim (:mod:`._library_risk`). The closure is taken once per ``GROUP`` steps."""
     closure = not statistical
-    group = GROUP if group is None else group
+    group = GROUP
 
     def one(carry, x):
         m, cov, dl = carry

@@ -60,8 +60,8 @@ from . import _checks
 from ._crossings import position_moments, velocity_slope
 from ._dynamics import error_dynamics, hurwitz
 from ._estimators import ESTIMATORS, group_obstacles
-from ._extended import (CORRECTION_SIZE, GROUP, MAX_HEADING_ERROR, GridSchedule,
-                        moment_checks, scan_events, step_operators)
+from ._extended import (CORRECTION_SIZE, MAX_HEADING_ERROR, GridSchedule, moment_checks,
+                        scan_events, step_operators)
 from ._jit import jit
 from ._linalg import congruence, mm, mv, unpack_sym
 from ._moments import RESULTS, result_code
@@ -157,7 +157,7 @@ def sequence_moments(vehicle, tables, velocities, seq, mean0, cov0, linearizatio
                              tables.phi_sub, tables.g_sub)
         means, covs, deltas, _, _, kappas = scan_events(
             vehicle, tables.trims.at(seq), tables.a0[seq], tables.d[seq], vel, sched, mean0,
-            cov0, linearization == "sigma", group=closure_group(n))
+            cov0, linearization == "sigma")
         keep = np.flatnonzero(real)
         means, covs = means[keep] + deltas[keep], unpack_sym(covs[keep], 6)
         kappa = jnp.concatenate([jnp.zeros((1, 6, 6, 6), mean0.dtype), kappas[keep]])
@@ -288,13 +288,6 @@ def _rows(fn, *xs):
                         jax.lax.map(lambda x: fn(*x), xs, batch_size=_BLOCK))
 
 
-def closure_group(n: int) -> int:
-    """The steps per closure of :func:`._extended.scan_events` for maneuvers of ``n``
-    steps: groups that stay within a maneuver (its steps padded to an even number), so
-    that a sequence's scan is its maneuvers' pieces composed."""
-    return GROUP if n % GROUP == 0 else 2
-
-
 def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
                    linearization):
     """One maneuver of trim ``trim`` from the state at its start (after the transition
@@ -325,7 +318,7 @@ def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
         means, packed, deltas, corr_end, _, kappas = scan_events(
             vehicle, tables.trims.at(trim[None]), tables.a0[trim][None],
             tables.d[trim][None], velocities[trim][None], sched, mean, cov,
-            linearization == "sigma", delta0=delta, group=closure_group(n))
+            linearization == "sigma", delta0=delta)
         covs = unpack_sym(packed, 6)
         end = (means[-1], covs[-1], corr_end)
         means = means + deltas

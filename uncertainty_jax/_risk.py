@@ -463,11 +463,9 @@ def pass_probability(vehicle, plan: Plan, obstacles, *, estimator: str = "rice",
     - ``num_steps``: adaptive only, the moments' even grid (>= 3; default 101). The
       error of the stepped moments grows with ``‖A₀‖₁·T/num_steps``: on the Otter's
       50 s turn (knots 0.5 s apart, ‖A₀‖₁h ≈ 10) P_pass of a wall along the turn is
-      0.8686 at 101 against 0.8712 at 1001 and a nonlinear Monte Carlo of
+      0.8685 at 101 against 0.8712 at 501 and a nonlinear Monte Carlo of
       0.8771 ± 0.0023 (``benchmarks/README.md``); a faster loop or a longer plan needs
-      more. Between, at 201–601, it scatters by up to 0.003 with where the maneuver
-      ends fall among the closure's groups of four steps (0.8703–0.8741), where the
-      loop's transient after a maneuver end (0.1 s) is as long as a step.
+      more.
     - ``initial_mean``, ``initial_cov``: as in :func:`propagate`.
     - ``log_failure``: return ``log(1 − P_pass)`` instead, accurate where ``P_pass ≈ 1``
       (use it as a risk objective for tuning).
