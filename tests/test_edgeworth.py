@@ -17,7 +17,7 @@ import uncertainty_jax as uj
 from _reference import edgeworth_crossing_rate, ekf_ode_moments
 from uncertainty_jax import _crossings, _risk
 from uncertainty_jax._extended import knot_moments
-from uncertainty_jax._nonlinear import local_velocity
+from uncertainty_jax._nonlinear import local_velocity, risk_block
 
 
 def _symmetric(t):
@@ -108,7 +108,7 @@ def test_position_cumulants_against_samples():
     ref = np.array([[1.0, 2.0, 0.7]])
     m, p, k3 = _crossings.position_moments(
         jnp.asarray(mean[None]), jnp.asarray(cov[None]), jnp.asarray(ref), jnp.asarray(nu[None]),
-        0.0, True, jnp.zeros((1, 6, 6, 6)))
+        0.0, True, jnp.zeros((1, 5, 5, 5)))
     e = rng.multivariate_normal(mean, cov, size=4_000_000)
     vel = np.asarray(jax.vmap(local_velocity, in_axes=(None, 0))(jnp.asarray(nu), jnp.asarray(e)))
     c, s = np.cos(0.7), np.sin(0.7)
@@ -129,14 +129,15 @@ def test_position_cumulants_against_samples():
 def test_third_moments_at_the_knots_against_the_moment_odes():
     """The extended propagation's κ after each event (the pair's end, and its midpoint
     by the same rule) against solve_ivp on the moment ODEs of ``_extended``, on the
-    paper plan: the largest entry to 3 % of the largest, at every knot."""
+    paper plan: the largest entry to 3 % of the largest, at every knot (on the states
+    that the position and its velocity depend on, which the propagation returns)."""
     tank, plan = uj.towing_tank(), uj.paper_plan()
     out = knot_moments(tank, jnp.asarray(plan.velocities), jnp.asarray(plan.durations), 121,
                        jnp.zeros(6), jnp.zeros((6, 6)), 12)
     times, kappa = np.asarray(out[0]), np.asarray(out[6])
     ref_m, ref_c, ref_k = ekf_ode_moments(tank, plan.velocities, plan.durations, times,
                                           rtol=1e-8, atol=1e-12, third=True)
-    ref_k = ref_k.reshape(len(times), 6, 6, 6)
+    ref_k = np.asarray(risk_block(ref_k.reshape(len(times), 6, 6, 6)))
     top = np.max(np.abs(ref_k))
     assert top > 0
     np.testing.assert_allclose(kappa[1:], ref_k[1:], atol=0.03 * top)

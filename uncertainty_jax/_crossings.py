@@ -40,8 +40,9 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.special import log_ndtr
 
-from ._linalg import mm, mt, mv
-from ._nonlinear import local_velocity
+from ._linalg import contract3, mm, mt, mv
+from ._nonlinear import (RISK_STATES, ground_velocity, local_velocity, position_jacobian,
+                         velocity_states)
 from ._special import (leggauss01, log_h, log_ndtr_diff, ndtr, ndtr_over_h,
                        ndtri_clipped)
 
@@ -54,8 +55,9 @@ _TWO_PI = 2.0 * math.pi
 
 def position_moments(mean, cov, reference, nu_r, jitter, about_mean=False, kappa=None):
     """Mean (K, 4) and covariance (K, 4, 4) of ``(p, ṗ)`` in the global frame; with the
-    error's third central moments ``kappa`` (K, 6, 6, 6) (``about_mean`` only), also
-    the third cumulants of ``(p, ṗ)`` (K, 4, 4, 4) (:func:`position_cumulants`).
+    error's third central moments on the states ``RISK_STATES``, ``kappa``
+    (K, 5, 5, 5) (``about_mean`` only; :func:`._nonlinear.risk_block`), also the third
+    cumulants of ``(p, ṗ)`` (K, 4, 4, 4) (:func:`position_cumulants`).
 
     The position ``p = r + J(ψ_r) e_xy`` is linear in the local error. The velocity
     ``ṗ = J(ψ_r) R(ψ_e)(ν_r + ν_e)_xy`` is linearised: about the reference, ``e₀ = 0``
@@ -77,11 +79,15 @@ def position_moments(mean, cov, reference, nu_r, jitter, about_mean=False, kappa
     sel_p = jnp.stack([jnp.stack([zero, zero, zero, one, zero, zero], -1),
                        jnp.stack([zero, zero, zero, zero, one, zero], -1)], -2)
     if about_mean:
-        # E[v(e)] to second order, v(ē) + ½ tr(∂²v Σ) (see above).
-        hess = jax.vmap(jax.hessian(local_velocity, argnums=1))(nu_r, mean)  # (K, 2, 6, 6)
-        vel = jax.vmap(local_velocity)(nu_r, mean) + 0.5 * jnp.sum(
-            hess * cov[:, None], axis=(-2, -1))
-        sel_v = jax.vmap(jax.jacfwd(local_velocity, argnums=1))(nu_r, mean)
+        # E[v(e)] to second order, v(ē) + ½ tr(∂²v Σ) (see above), in the states that
+        # v depends on (the Hessian's full (K, 2, 6, 6) was mostly zeros, and took as
+        # long as the rest of this function).
+        q = velocity_states(mean)
+        cov_q = velocity_states(mt(velocity_states(cov)))  # (K, 3, 3)
+        hess = jax.vmap(jax.hessian(ground_velocity, argnums=1))(nu_r, q)  # (K, 2, 3, 3)
+        vel = jax.vmap(ground_velocity)(nu_r, q) + 0.5 * jnp.sum(hess * cov_q[:, None],
+                                                                 axis=(-2, -1))
+        sel_v = jax.vmap(position_jacobian)(nu_r, mean)[:, 2:]
     else:
         vel = nu_r[:, :2]
         sel_v = jnp.stack([jnp.stack([one, zero, zero, zero, zero, -v_r], -1),
@@ -98,35 +104,33 @@ def position_moments(mean, cov, reference, nu_r, jitter, about_mean=False, kappa
     p = 0.5 * (p + jnp.swapaxes(p, -1, -2)) + jitter * jnp.eye(4, dtype=p.dtype)
     if kappa is None:
         return m, p
-    curv = jnp.concatenate([jnp.zeros_like(hess), mm(rot, hess.reshape(
-        hess.shape[0], 2, 36)).reshape(hess.shape)], 1)  # (K, 4, 6, 6): ∂²(p, ṗ)/∂e²
+    # (K, 2, 3, 3): ∂²ṗ/∂e² in VELOCITY_STATES (the position is linear in the error)
+    curv = mm(rot, hess.reshape(hess.shape[0], 2, 9)).reshape(hess.shape)
     return m, p, position_cumulants(h, hs, curv, kappa)
-
-
-def contract3(h, k):
-    """``h ⊗ h ⊗ h κ``: each index of the third-order tensor ``k`` (..., n, n, n)
-    carried by ``h`` (..., r, n), (..., r, r, r); as broadcast-reduces (``_linalg``)."""
-    k = jnp.sum(h[..., :, :, None, None] * k[..., None, :, :, :], axis=-3)  # [a, j, l]
-    k = jnp.sum(h[..., None, :, :, None] * k[..., :, None, :, :], axis=-2)  # [a, b, l]
-    return jnp.sum(h[..., None, None, :, :] * k[..., :, :, None, :], axis=-1)
 
 
 def position_cumulants(h, hs, curv, kappa):
     """Third cumulants of ``y = (p, ṗ)`` (K, 4, 4, 4), from those of the error,
-    ``κ = E[xxx]`` (K, 6, 6, 6), ``x = e₀ − μ``, to the order the moments carry them.
+    ``κ = E[xxx]``, ``x = e₀ − μ``, to the order the moments carry them.
 
-    With ``y ≈ y(μ) + h x + ½ xᵀ Cₐ x`` (``h`` (K, 4, 6) the Jacobian, ``Cₐ`` (K, 4, 6, 6)
-    the Hessian of component ``a``, nonzero for the velocity's rows) and ``x`` Gaussian
-    at second order (``Σ``; ``hs = hΣ``),
+    With ``y ≈ y(μ) + h x + ½ xᵀ Cₐ x`` (``h`` (K, 4, 6) the Jacobian, ``Cₐ`` the Hessian
+    of component ``a``, zero for the position's rows, ``curv`` (K, 2, 3, 3) the
+    velocity's, in the states it depends on, :data:`._nonlinear.VELOCITY_STATES`) and
+    ``x`` Gaussian at second order (``Σ``; ``hs = hΣ``),
 
         κ_y[a, b, c] = (h ⊗ h ⊗ h κ)_abc + T_c,ab + T_b,ac + T_a,bc,   T_c = (hΣ) C_c (hΣ)ᵀ,
 
     the second part the skewness that the velocity's curvature in the heading error
     makes of a Gaussian spread (``cum(hₐx, h_b x, ½ xᵀC_c x)``), the first what the
-    drift's curvature has made of it along the plan (:mod:`._extended`).
+    drift's curvature has made of it along the plan (:mod:`._extended`), from its
+    block on the states that ``y`` depends on, ``kappa`` (K, 5, 5, 5)
+    (:func:`._nonlinear.risk_block`; ``h`` is zero in the yaw rate's column).
     """
+    hs = velocity_states(hs)
     u = jnp.sum(hs[:, None, :, :, None] * curv[:, :, None, :, :], axis=-2)  # [c, a, j]
     t = jnp.sum(u[:, :, :, None, :] * hs[:, None, None, :, :], axis=-1)  # [c, a, b]
+    t = jnp.concatenate([jnp.zeros_like(t), t], axis=1)  # T_c = 0 for the position
+    h = jnp.stack([h[..., i] for i in RISK_STATES], -1)
     return contract3(h, kappa) + jnp.moveaxis(t, 1, 3) + jnp.swapaxes(t, 1, 2) + t
 
 

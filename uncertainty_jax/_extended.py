@@ -98,7 +98,7 @@ from ._dynamics import error_dynamics, trim_checks
 from ._linalg import (congruence, mm, mt, mtv, mv, pack_sym, sym,
                       transposed_sandwich, unpack_sym)
 from ._moments import RESULTS, result_code
-from ._nonlinear import local_drift, local_jacobian_t
+from ._nonlinear import local_drift, local_jacobian_t, risk_block
 from ._plan import arc, compose, start_poses
 from ._transition import transition
 
@@ -344,13 +344,14 @@ def drift_hessian(vehicle, trims, velocities, j, mid, cov):
     f0, axes, cross = f[0], f[1:13].reshape(6, 2, 6), f[13:].reshape(len(pairs), 2, 6)
     sums = axes[:, 0] + axes[:, 1] - 2 * f0  # (6, 6): [a, out], sₐ² H[:, a, a]
     diag = sums / step[:, None] ** 2
-    a_idx, b_idx = np.asarray(pairs).T
-    off = ((cross[:, 0] + cross[:, 1] - 2 * f0 - sums[a_idx] - sums[b_idx])
-           / (2 * step[a_idx] * step[b_idx])[:, None])  # (15, 6)
-    hess = jnp.zeros((6, 6, 6), mid.dtype)
-    hess = hess.at[:, np.arange(6), np.arange(6)].set(diag.T)
-    hess = hess.at[:, a_idx, b_idx].set(off.T).at[:, b_idx, a_idx].set(off.T)
-    return hess
+    off = [(cross[q, 0] + cross[q, 1] - 2 * f0 - sums[a] - sums[b]) / (2 * step[a] * step[b])
+           for q, (a, b) in enumerate(pairs)]  # (6,) each
+    # Assembled from slices: scatters into the (6, 6, 6) were loops on XLA's CPU
+    # backend, about 8 % of the position process's time in a profile.
+    place = {pair: q for q, pair in enumerate(pairs)}
+    cols = [diag[a] if a == b else off[place[(min(a, b), max(a, b))]]
+            for a in range(6) for b in range(6)]
+    return jnp.stack(cols, -1).reshape(6, 6, 6)
 
 
 #: Size of the correction state carried along the extended scan: the mean's correction
@@ -490,8 +491,9 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
     (after its jump, if any): (E, 6), (E, 21) packed, (E, 6), the correction state
     at the end, ``[δ, κ]`` (CORRECTION_SIZE,), from ``delta0`` (zero by default) at the
     start, the closure's covariance rates (E, 21) packed, and the third central moments
-    ``κ`` after every event (E, 6, 6, 6) (zero for ``statistical``), which the risk's
-    Edgeworth law takes
+    ``κ`` after every event, its block on the states that the position and the
+    velocity over ground depend on (E, 5, 5, 5) (:func:`._nonlinear.risk_block`; zero
+    for ``statistical``), which the risk's Edgeworth law takes
     (:func:`._crossings.position_cumulants`). ``trims``, ``a0``, ``d``,
     ``velocities`` are per maneuver (``sched.idx`` indexes them); ``sched.op_index``
     indexes the operator tables ``sched.phi``, ``sched.q``, ``sched.g``, whose row
@@ -550,12 +552,11 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
                     source = transposed_sandwich(flows[i], source)
                 out.append(covs[i] + lengths[i] * source)
             covs = jnp.stack(out)
-            kappas_out = jnp.stack(k_out)
+            kappas_out = risk_block(jnp.stack(k_out))
             kappa = k_now
             packed_rate = pack_sym(rate)
         else:
             packed_rate = jnp.zeros((21,), m.dtype)
-            kappas_out = jnp.broadcast_to(kappa, (group, 6, 6, 6))
 
         def strang(delta, b_t, f, c):  # as the covariance: half the flow, B, half the flow
             half = mv(sched.g[f], c)
@@ -581,9 +582,11 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
                 dl_now = strang(dl_now, bs[k], f[k], c)
                 dls.append(dl_now)
         corr = jnp.concatenate([dl_now, kappa.reshape(-1)])
+        if not closure:
+            kappas_out = jnp.zeros((group, 5, 5, 5), m.dtype)
         return (ms[-1], covs[-1], corr), (ms, pack_sym(covs), jnp.stack(dls),
                                           jnp.broadcast_to(packed_rate, (group, 21)),
-                                          kappas_out.reshape(group, -1))
+                                          kappas_out)
 
     xs = (sched.idx, sched.op_index, sched.h, sched.jump)
     events = sched.h.shape[0]
@@ -598,7 +601,7 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
         delta0 = jnp.zeros((CORRECTION_SIZE,), mean0.dtype)
     (_, _, corr_end), (means, covs, deltas, rates, kappas) = jax.lax.scan(
         group_step, (mean0, cov0, delta0), xs)
-    kappas = kappas.reshape((-1, 6, 6, 6))[:events]
+    kappas = kappas.reshape((-1, 5, 5, 5))[:events]
     means = means.reshape((-1, 6))[:events]
     covs = covs.reshape((-1, covs.shape[-1]))[:events]
     deltas = deltas.reshape((-1, 6))[:events]
@@ -616,16 +619,17 @@ def grid_moments(vehicle, velocities, durations, num_times, mean0, cov0, squarin
     linearisation of :func:`mean_step`).
 
     **Returns:** ``(mean (K, 6), cov (K, 6, 6), reference (K, 3), idx (K,),
-    kappa (K, 6, 6, 6), result ())``, ``result`` a :class:`RESULTS` code;
+    kappa (K, 5, 5, 5), result ())``, ``result`` a :class:`RESULTS` code;
     ``idx`` is the maneuver of each time (left limits on boundaries, as in
-    :func:`propagate`), ``kappa`` the third central moments (zero for ``statistical``,
+    :func:`propagate`), ``kappa`` the third central moments on the states that the
+    position depends on (:func:`._nonlinear.risk_block`; zero for ``statistical``,
     which carries none).
     """
     sched, _, checks, late, mean0, cov0, means, covs, (deltas, _, kappas) = _run(
         vehicle, velocities, durations, num_times, mean0, cov0, squarings, statistical)
     mean = jnp.concatenate([mean0[None], (means + deltas)[sched.place]])
     cov = jnp.concatenate([cov0[None], unpack_sym(covs[sched.place], 6)])
-    kappa = jnp.concatenate([jnp.zeros((1, 6, 6, 6), mean.dtype), kappas[sched.place]])
+    kappa = jnp.concatenate([jnp.zeros((1, 5, 5, 5), mean.dtype), kappas[sched.place]])
     reference = reference_at(velocities, durations, sched.out_idx, sched.grid)
     return mean, cov, reference, sched.out_idx, kappa, result_code(
         *checks, *late, *moment_checks(mean, cov))
@@ -643,7 +647,8 @@ def knot_moments(vehicle, velocities, durations, num_steps, mean0, cov0, squarin
     mean's rate to first order, the drift ``F(ē)``, from the left and from the right of
     each knot (they differ at maneuver ends, where the state jumps and the dynamics
     change): ``((mean, idx, rate) left, rate right)``, for the velocity's slopes in
-    :mod:`._nodes`; ``kappa`` (E, 6, 6, 6) the third central moments (zero for
+    :mod:`._nodes`; ``kappa`` (E, 5, 5, 5) the third central moments on the states
+    that the position depends on (:func:`._nonlinear.risk_block`; zero for
     ``statistical``), returned before ``result``."""
     sched, (_, _, _, trims), checks, late, mean0, cov0, means, covs, (deltas, _, kappas) = _run(
         vehicle, velocities, durations, num_steps, mean0, cov0, squarings, statistical)
@@ -665,7 +670,7 @@ def knot_moments(vehicle, velocities, durations, num_steps, mean0, cov0, squarin
 
     rate = jax.vmap(drift)(idx, mean)
     rate_left = jax.vmap(drift)(idx_left, mean_left)
-    kappa = jnp.concatenate([jnp.zeros((1, 6, 6, 6), mean.dtype), kappas[:-1]])
+    kappa = jnp.concatenate([jnp.zeros((1, 5, 5, 5), mean.dtype), kappas[:-1]])
     return times, mean, cov, reference, idx, ((mean_left, idx_left, rate_left), rate), \
         kappa, result_code(*checks, *late, *moment_checks(mean, cov))
 

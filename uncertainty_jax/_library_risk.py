@@ -66,7 +66,7 @@ from ._jit import jit
 from ._linalg import congruence, mm, mv, unpack_sym
 from ._moments import RESULTS, result_code
 from ._nodes import nodes_process, secant_slopes
-from ._nonlinear import local_drift
+from ._nonlinear import local_drift, risk_block
 from ._plan import arc, compose, start_poses
 from ._risk import risk_on_grid
 
@@ -160,7 +160,7 @@ def sequence_moments(vehicle, tables, velocities, seq, mean0, cov0, linearizatio
             cov0, linearization == "sigma")
         keep = np.flatnonzero(real)
         means, covs = means[keep] + deltas[keep], unpack_sym(covs[keep], 6)
-        kappa = jnp.concatenate([jnp.zeros((1, 6, 6, 6), mean0.dtype), kappas[keep]])
+        kappa = jnp.concatenate([jnp.zeros((1, 5, 5, 5), mean0.dtype), kappas[keep]])
         if pad:  # the jumps followed the inert steps: the kept states are before them
             jump = jnp.zeros_like(jump)
     # The scans' states are after each step's jump; a maneuver's last grid time is its
@@ -294,7 +294,7 @@ def maneuver_piece(vehicle, tables, velocities, trim, mean, cov, delta, pose,
     jump): the moments after each of its ``n`` steps, ``(mean (n, 6), cov (n, 6, 6))``
     (the mean with its correction ``δ``), the reference poses (n, 3), and the state at
     its end ``(mean, cov, [δ, κ])`` before any jump, and the third central moments after
-    each step (n, 6, 6, 6) (None about the reference): the steps of
+    each step on the risk states (n, 5, 5, 5) (None about the reference): the steps of
     :func:`sequence_moments` for one maneuver."""
     n = tables.arcs.shape[1]
     if linearization == "reference":
@@ -355,7 +355,7 @@ def _piece(vehicle, tables, velocities, groups, l, prev_l, m, c, dl, pose, *, es
     nu_r = jnp.broadcast_to(velocities[l], reference.shape)
     k3 = ()  # the third cumulants of (p, ṗ), with the "mean" linearisation's moments
     if linearization == "mean":
-        kappas = jnp.concatenate([dl[6:].reshape(1, 6, 6, 6), kappas])
+        kappas = jnp.concatenate([risk_block(dl[6:].reshape(1, 6, 6, 6)), kappas])
         mp, pp, k3 = position_moments(means, covs, reference, nu_r, jitter, about_mean,
                                       kappas)
         k3 = (k3,)

@@ -54,6 +54,14 @@ def unpack_sym(v, n: int):
     return jnp.stack(rows, axis=-2)
 
 
+def contract3(h, k):
+    """``h ⊗ h ⊗ h κ``: each index of the third-order tensor ``k`` (..., n, n, n)
+    carried by ``h`` (..., r, n), (..., r, r, r); as broadcast-reduces."""
+    k = jnp.sum(h[..., :, :, None, None] * k[..., None, :, :, :], axis=-3)  # [a, j, l]
+    k = jnp.sum(h[..., None, :, :, None] * k[..., :, None, :, :], axis=-2)  # [a, b, l]
+    return jnp.sum(h[..., None, None, :, :] * k[..., :, :, None, :], axis=-1)
+
+
 def congruence(phi, sigma):
     """``phi @ sigma @ phiᵀ``, symmetrised."""
     return sym(mm(mm(phi, sigma), mt(phi)))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._linalg import mv
 
@@ -73,9 +74,48 @@ def local_jacobian_t(vehicle, trim, nu_r, e):
                                       (v,))[1])(basis)
 
 
+#: The error states that the velocity over ground depends on (:func:`local_velocity`):
+#: ``u_e, v_e, ψ_e``.
+VELOCITY_STATES = (0, 1, 5)
+
+#: Those that the position error and the velocity over ground depend on: all but the
+#: yaw rate. The extended propagation returns the third moments of these only
+#: (:func:`risk_block`), which are all that the position's cumulants take
+#: (:func:`._crossings.position_cumulants`).
+RISK_STATES = (0, 1, 3, 4, 5)
+
+
+def risk_block(kappa):
+    """The block of the third moments ``kappa`` (..., 6, 6, 6) on the states
+    :data:`RISK_STATES`: (..., 5, 5, 5)."""
+    s = np.asarray(RISK_STATES)
+    return kappa[..., s[:, None, None], s[None, :, None], s[None, None, :]]
+
+
 def local_velocity(nu_r, e):
     """The vehicle's velocity over ground in the reference frame, ``R(ψ_e)(ν_r + ν_e)``
     restricted to x, y (2,); the global velocity is ``J(ψ_r)`` times it."""
-    c, s = jnp.cos(e[5]), jnp.sin(e[5])
-    u, v = nu_r[0] + e[0], nu_r[1] + e[1]
+    return ground_velocity(nu_r, velocity_states(e))
+
+
+def velocity_states(e):
+    """``e``'s states :data:`VELOCITY_STATES` (..., 3) (as slices, not a gather)."""
+    return jnp.stack([e[..., i] for i in VELOCITY_STATES], -1)
+
+
+def ground_velocity(nu_r, q):
+    """:func:`local_velocity` as a function of the states it depends on,
+    ``q = (u_e, v_e, ψ_e)`` (:data:`VELOCITY_STATES`)."""
+    c, s = jnp.cos(q[2]), jnp.sin(q[2])
+    u, v = nu_r[0] + q[0], nu_r[1] + q[1]
     return jnp.stack([c * u - s * v, s * u + c * v])
+
+
+def position_jacobian(nu_r, e):
+    """``∂(ε_x, ε_y, v)/∂e`` at ``e`` (4, 6): the Jacobian of the position error and the
+    velocity over ground (:func:`local_velocity`), both in the reference frame."""
+    jac = jax.jacfwd(ground_velocity, argnums=1)(nu_r, velocity_states(e))  # (2, 3)
+    zero = jnp.zeros_like(jac[:, 0])
+    vel = jnp.stack([jac[:, VELOCITY_STATES.index(i)] if i in VELOCITY_STATES else zero
+                     for i in range(6)], -1)  # columns as slices, not a scatter
+    return jnp.concatenate([jnp.eye(6, dtype=e.dtype)[3:5], vel])
