@@ -41,7 +41,7 @@ import jax.numpy as jnp
 from jax.scipy.special import log_ndtr
 
 from ._linalg import contract3, mm, mt, mv
-from ._nonlinear import (RISK_STATES, ground_velocity, local_velocity, position_jacobian,
+from ._nonlinear import (RISK_STATES, ground_velocity, local_velocity, velocity_jacobian,
                          velocity_states)
 from ._special import (leggauss01, log_h, log_ndtr_diff, ndtr, ndtr_over_h,
                        ndtri_clipped)
@@ -80,14 +80,14 @@ def position_moments(mean, cov, reference, nu_r, jitter, about_mean=False, kappa
                        jnp.stack([zero, zero, zero, zero, one, zero], -1)], -2)
     if about_mean:
         # E[v(e)] to second order, v(ē) + ½ tr(∂²v Σ) (see above), in the states that
-        # v depends on (the Hessian's full (K, 2, 6, 6) was mostly zeros, and took as
-        # long as the rest of this function).
+        # v depends on (the Hessian's full (K, 2, 6, 6) was mostly zeros, built by pad
+        # fusions: about 8 % of the position process in a trace).
         q = velocity_states(mean)
         cov_q = velocity_states(mt(velocity_states(cov)))  # (K, 3, 3)
         hess = jax.vmap(jax.hessian(ground_velocity, argnums=1))(nu_r, q)  # (K, 2, 3, 3)
         vel = jax.vmap(ground_velocity)(nu_r, q) + 0.5 * jnp.sum(hess * cov_q[:, None],
                                                                  axis=(-2, -1))
-        sel_v = jax.vmap(position_jacobian)(nu_r, mean)[:, 2:]
+        sel_v = jax.vmap(velocity_jacobian)(nu_r, mean)
     else:
         vel = nu_r[:, :2]
         sel_v = jnp.stack([jnp.stack([one, zero, zero, zero, zero, -v_r], -1),
@@ -140,7 +140,7 @@ def velocity_slope(mean, rate, reference, nu_r):
     ``ṗ = J(ψ_r) v(ν_r, e)``, so ``p̈ = J(ψ_r)(r_r E v + (∂v/∂e) ė)``, with ``E`` the
     generator of planar rotations (the velocities' Hermite slopes in :mod:`._nodes`)."""
     vel = jax.vmap(local_velocity)(nu_r, mean)
-    jac = jax.vmap(jax.jacfwd(local_velocity, argnums=1))(nu_r, mean)
+    jac = jax.vmap(velocity_jacobian)(nu_r, mean)
     turn = nu_r[:, 2:3] * jnp.stack([-vel[:, 1], vel[:, 0]], -1)
     c, s = jnp.cos(reference[:, 2]), jnp.sin(reference[:, 2])
     rot = jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)

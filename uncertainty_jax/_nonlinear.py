@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ._linalg import mv
 
@@ -87,9 +86,12 @@ RISK_STATES = (0, 1, 3, 4, 5)
 
 def risk_block(kappa):
     """The block of the third moments ``kappa`` (..., 6, 6, 6) on the states
-    :data:`RISK_STATES`: (..., 5, 5, 5)."""
-    s = np.asarray(RISK_STATES)
-    return kappa[..., s[:, None, None], s[None, :, None], s[None, None, :]]
+    :data:`RISK_STATES`: (..., 5, 5, 5) (as slices, not a gather: it runs inside the
+    extended scan)."""
+    for axis in (-3, -2, -1):
+        kappa = jnp.concatenate([jax.lax.slice_in_dim(kappa, 0, 2, axis=axis),
+                                 jax.lax.slice_in_dim(kappa, 3, 6, axis=axis)], axis)
+    return kappa
 
 
 def local_velocity(nu_r, e):
@@ -111,11 +113,10 @@ def ground_velocity(nu_r, q):
     return jnp.stack([c * u - s * v, s * u + c * v])
 
 
-def position_jacobian(nu_r, e):
-    """``∂(ε_x, ε_y, v)/∂e`` at ``e`` (4, 6): the Jacobian of the position error and the
-    velocity over ground (:func:`local_velocity`), both in the reference frame."""
+def velocity_jacobian(nu_r, e):
+    """``∂v/∂e`` at ``e`` (2, 6): the Jacobian of the velocity over ground
+    (:func:`local_velocity`), forward mode in the three states it depends on."""
     jac = jax.jacfwd(ground_velocity, argnums=1)(nu_r, velocity_states(e))  # (2, 3)
     zero = jnp.zeros_like(jac[:, 0])
-    vel = jnp.stack([jac[:, VELOCITY_STATES.index(i)] if i in VELOCITY_STATES else zero
-                     for i in range(6)], -1)  # columns as slices, not a scatter
-    return jnp.concatenate([jnp.eye(6, dtype=e.dtype)[3:5], vel])
+    return jnp.stack([jac[:, VELOCITY_STATES.index(i)] if i in VELOCITY_STATES else zero
+                      for i in range(6)], -1)  # columns as slices, not a scatter
