@@ -311,6 +311,29 @@ def test_blocked_forward_pass_equals_single_plans_and_forward_mode_matches_fd(ta
     assert abs(float(tangent) - fd) <= 1e-5 * max(1.0, abs(fd))
 
 
+def test_adaptive_blocks_with_padding_equal_single_plans(paper, monkeypatch):
+    # The adaptive pass's nested blocks, shrunk so that 23 plans make 3 process blocks of
+    # 2 estimator blocks of 4 (one padded plan per block, the last block 5), with a
+    # vehicle batched along the plans: each plan's P_pass is that of its own call.
+    from uncertainty_jax import _risk
+    monkeypatch.setattr(_risk, "_BLOCK", 4)
+    monkeypatch.setattr(_risk, "PROCESS_BLOCK", 8)
+    n = 23
+    rng = np.random.default_rng(5)
+    vel = np.asarray(paper.velocities) * rng.uniform(0.95, 1.05, (n, 3, 1))
+    dur = np.asarray(paper.durations) * rng.uniform(0.9, 1.1, (n, 3))
+    nodes = rng.standard_normal((n, 3))
+    vehicles = jax.vmap(lambda x: uj.towing_tank_estimated(x, 0.1, 1e-3))(nodes)
+    assert vehicles.batch_shape == (n,)
+    obs = [lib(WALL), lib(SQUARE)]
+    out = np.asarray(uj.pass_probability(vehicles, uj.Plan(vel, dur), obs))
+    single = jax.jit(lambda x, v, d: uj.pass_probability(
+        uj.towing_tank_estimated(x, 0.1, 1e-3), uj.Plan(v, d), obs))
+    loop = np.array([float(single(nodes[i], vel[i], dur[i])) for i in range(n)])
+    assert np.ptp(out) > 0.5  # a spread of risks, not all near certain
+    np.testing.assert_allclose(out, loop, rtol=1e-10, atol=1e-14)
+
+
 @pytest.mark.slow
 def test_float32_agrees_with_float64(tank, paper):
     f32 = lambda x: jax.tree.map(lambda y: jnp.asarray(y, jnp.float32), x)  # noqa: E731

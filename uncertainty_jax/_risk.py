@@ -60,6 +60,10 @@ def _grid_inputs(velocities, durations, num_times):
 
 _BLOCK = 64  # plans per block of the forward pass (see _pass_rows)
 
+#: Most plans per block of the adaptive placement's position process (see
+#: :func:`_pass_rows`), a whole number of ``_BLOCK``.
+PROCESS_BLOCK = 256
+
 
 def grid_process(vehicle, velocities, durations, mean0, cov0, squarings, num_times,
                   linearization):
@@ -249,6 +253,12 @@ def _pass_rows(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_b
     The forward pass runs in blocks of ``_BLOCK`` plans (``lax.map``): the moments on the
     grid, (block, times, 6, 6), and the per-time crossing intermediates, (block, edges,
     times, nodes), then stay in cache instead of passing through memory between fusions.
+    The adaptive placement's position process, a scan of some hundred small steps, runs
+    in wider blocks of up to :data:`PROCESS_BLOCK` plans, each step's fixed cost shared
+    by more plans, and its estimator within them in blocks of ``_BLOCK``. (Measured,
+    1024 plans, a wall and a triangle, paired in one process, this 2-core CPU: 0.83 to
+    0.87 of the time of blocks of 64 for both; one ``vmap`` of the whole batch 0.92 to
+    1.02, blocks of 128 0.90 to 0.97.)
     Derivatives go through the plain ``vmap`` (the JVP rule below): reverse mode through
     the blocked loop would stack its residuals per block.
 
@@ -257,18 +267,42 @@ def _pass_rows(vehicle, velocities, durations, mean0, cov0, obstacles, vehicle_b
     compilation is most of a first call's time.
     """
     size = velocities.shape[0]
-    block = max(1, min(size, _BLOCK))
     rows = (velocities, durations, mean0, cov0) + ((vehicle,) if vehicle_batched else ())
-    pad = -size % block
+    if placement == "uniform":
+        block = max(1, min(size, _BLOCK))
+        pad = -size % block
+    else:
+        # ``outer`` blocks of ``inner`` estimator blocks of ``each`` plans, as even as
+        # that allows: fewer than one padded plan per estimator block.
+        outer = -(-size // PROCESS_BLOCK)
+        inner = -(-size // (outer * _BLOCK))
+        each = -(-size // (outer * inner))
+        block = inner * each
+        pad = outer * block - size
     if pad:
         rows = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), rows)
 
-    def one(xs):
-        veh = xs[4] if vehicle_batched else vehicle
-        return _pass_one(veh, *xs[:4], obstacles, squarings, num_times, estimator,
-                         log_failure, linearization, placement, num_steps)
+    if placement == "uniform":
+        def one(xs):
+            veh = xs[4] if vehicle_batched else vehicle
+            return _pass_one(veh, *xs[:4], obstacles, squarings, num_times, estimator,
+                             log_failure, linearization, placement, num_steps)
 
-    return jax.lax.map(one, rows, batch_size=block)[:size]
+        return jax.lax.map(one, rows, batch_size=block)[:size]
+
+    def whole(xs):
+        veh = xs[4] if vehicle_batched else vehicle
+        in_axes = (0 if vehicle_batched else None, 0, 0, 0, 0)
+        parts, result = jax.vmap(
+            lambda *a: _knot_process(*a, squarings, num_steps, linearization),
+            in_axes=in_axes)(veh, *xs[:4])
+        risk = jax.lax.map(lambda p: _estimate(p, obstacles, placement, num_times,
+                                               estimator, log_failure),
+                           parts, batch_size=each)
+        return jnp.where(result == RESULTS.successful, risk, jnp.nan)
+
+    blocks = jax.tree.map(lambda x: x.reshape((outer, block) + x.shape[1:]), rows)
+    return jax.lax.map(whole, blocks).reshape(-1)[:size]
 
 
 @_pass_rows.defjvp
