@@ -124,6 +124,14 @@ def test_position_cumulants_against_samples():
     kap = _symmetric(rng.normal(size=(6, 6, 6)))
     np.testing.assert_allclose(_crossings.contract3(jnp.asarray(h), jnp.asarray(kap)),
                                np.einsum("ai,bj,ck,ijk->abc", h, h, h, kap), rtol=1e-12)
+    # The distinct entries that the crossing rates take, for a whitening (3, 4) per node.
+    from uncertainty_jax._linalg import DISTINCT3, contract3_distinct
+    hw = rng.normal(size=(5, 3, 4))
+    kw = np.stack([_symmetric(x) for x in rng.normal(size=(5, 4, 4, 4))])
+    full = np.einsum("nai,nbj,nck,nijk->nabc", hw, hw, hw, kw)
+    np.testing.assert_allclose(contract3_distinct(jnp.asarray(hw), jnp.asarray(kw)),
+                               np.stack([full[:, a, b, c] for a, b, c in DISTINCT3], -1),
+                               rtol=1e-12)
 
 
 def test_third_moments_at_the_knots_against_the_moment_odes():

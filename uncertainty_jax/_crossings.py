@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.special import log_ndtr
 
-from ._linalg import contract3, mm, mt, mv
+from ._linalg import contract3, contract3_distinct, mm, mt, mv
 from ._nonlinear import (RISK_STATES, ground_velocity, local_velocity, velocity_jacobian,
                          velocity_states)
 from ._special import (leggauss01, log_h, log_ndtr_diff, ndtr, ndtr_over_h,
@@ -201,7 +201,7 @@ def log_crossing_rate(m, p, a, u, n, length, kappa, k3=None):
     log_e = jnp.log(sd) + log_h(kappa[..., None] * md / sd)
     log_avg = jax.scipy.special.logsumexp(log_e + jnp.log(w), axis=-1)
     if k3 is not None:
-        skew = contract3(mm(_whitening(vs, gain, c2, vt, vd), rows), k3)
+        skew = contract3_distinct(mm(_whitening(vs, gain, c2, vt, vd), rows), k3)
         sign = kappa[..., None]
         t = sign * md / sd
         if kappa.ndim == 2:
@@ -244,11 +244,12 @@ def _skew_ratio(skew, w1, zeta, sign, t):
     counted sign and ``v`` the counted velocity's standardised deviation, so that the
     correction is a cubic ``A₀ + A₁v + A₂v² + A₃v³`` in ``v`` and its weighted means
     are closed: with ``M₀ = tΦ(t) + φ(t)`` (``t`` the counted velocity's standardised
-    conditional mean), ``E[(t + v)⁺ vⁿ]/M₀`` is ``1, Φ/M₀, 1 + φ/M₀, 3Φ/M₀ − tφ/M₀``."""
+    conditional mean), ``E[(t + v)⁺ vⁿ]/M₀`` is ``1, Φ/M₀, 1 + φ/M₀, 3Φ/M₀ − tφ/M₀``.
+    ``skew``: the whitened cumulants' distinct entries (..., 10), in the order of
+    :data:`._linalg.DISTINCT3`."""
     k = jnp.clip(skew, -MAX_SKEW, MAX_SKEW)
-    k111, k112, k122, k222 = k[..., 0, 0, 0], k[..., 0, 0, 1], k[..., 0, 1, 1], k[..., 1, 1, 1]
-    k113, k123, k223 = k[..., 0, 0, 2], k[..., 0, 1, 2], k[..., 1, 1, 2]
-    k133, k233, k333 = k[..., 0, 2, 2], k[..., 1, 2, 2], k[..., 2, 2, 2]
+    k111, k112, k122, k222, k113, k123, k223, k133, k233, k333 = (
+        k[..., i] for i in range(10))
     b1 = k111 + k122 + k133
     b2 = k112 + k222 + k233
     b3 = k113 + k223 + k333

@@ -62,6 +62,31 @@ def contract3(h, k):
     return jnp.sum(h[..., None, None, :, :] * k[..., :, :, None, :], axis=-1)
 
 
+#: The distinct entries ``(a, b, c)``, ``a <= b <= c``, of a symmetric third-order tensor
+#: in three dimensions, in the order of :func:`contract3_distinct`.
+DISTINCT3 = ((0, 0, 0), (0, 0, 1), (0, 1, 1), (1, 1, 1), (0, 0, 2), (0, 1, 2), (1, 1, 2),
+             (0, 2, 2), (1, 2, 2), (2, 2, 2))
+
+
+def contract3_distinct(h, k):
+    """The distinct entries (..., 10) of ``contract3(h, k)`` for ``h`` (..., 3, n) and a
+    symmetric ``k`` (..., n, n, n), in the order of :data:`DISTINCT3`: the same sums,
+    each symmetric partial contraction once (``h_ai k_ijl`` for ``j <= l``, then
+    ``h_bj`` of that for ``a <= b``), written out as products of slices, not as
+    reductions over axes of length ``n``."""
+    n = h.shape[-1]
+    first = {(a, j, l): sum(h[..., a, i] * k[..., i, j, l] for i in range(n))
+             for a in range(3) for j in range(n) for l in range(j, n)}
+
+    def part(a, j, l):
+        return first[(a, j, l) if j <= l else (a, l, j)]
+
+    second = {(a, b, l): sum(h[..., b, j] * part(a, j, l) for j in range(n))
+              for a in range(3) for b in range(a, 3) for l in range(n)}
+    return jnp.stack([sum(h[..., c, l] * second[(a, b, l)] for l in range(n))
+                      for a, b, c in DISTINCT3], -1)
+
+
 def congruence(phi, sigma):
     """``phi @ sigma @ phiᵀ``, symmetrised."""
     return sym(mm(mm(phi, sigma), mt(phi)))
