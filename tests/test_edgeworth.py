@@ -9,6 +9,7 @@ import os
 import sys
 
 import jax
+import jax.test_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -132,6 +133,15 @@ def test_position_cumulants_against_samples():
     np.testing.assert_allclose(contract3_distinct(jnp.asarray(hw), jnp.asarray(kw)),
                                np.stack([full[:, a, b, c] for a, b, c in DISTINCT3], -1),
                                rtol=1e-12)
+    # Its derivative rule, both modes, against numerical differences (in symmetric
+    # directions of k: the rule is that of a symmetric tensor).
+    def sym_last3(t):
+        return sum(jnp.transpose(t, (0,) + tuple(1 + np.asarray(perm)))
+                   for perm in itertools.permutations(range(3))) / 6.0
+
+    jax.test_util.check_grads(lambda a, b: contract3_distinct(a, sym_last3(b)),
+                              (jnp.asarray(hw), jnp.asarray(kw)), order=1,
+                              modes=("fwd", "rev"))
 
 
 def test_third_moments_at_the_knots_against_the_moment_odes():

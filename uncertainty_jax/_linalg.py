@@ -9,6 +9,7 @@ through :func:`mm` and :func:`mv`.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -68,12 +69,17 @@ DISTINCT3 = ((0, 0, 0), (0, 0, 1), (0, 1, 1), (1, 1, 1), (0, 0, 2), (0, 1, 2), (
              (0, 2, 2), (1, 2, 2), (2, 2, 2))
 
 
+@jax.custom_jvp
 def contract3_distinct(h, k):
     """The distinct entries (..., 10) of ``contract3(h, k)`` for ``h`` (..., 3, n) and a
     symmetric ``k`` (..., n, n, n), in the order of :data:`DISTINCT3`: the same sums,
     each symmetric partial contraction once (``h_ai k_ijl`` for ``j <= l``, then
     ``h_bj`` of that for ``a <= b``), written out as products of slices, not as
-    reductions over axes of length ``n``."""
+    reductions over axes of length ``n``.
+
+    Its derivative rule is written with :func:`contract3`'s few broadcast-reduces: the
+    products of slices are hundreds of operations, and differentiated one by one they
+    made the tuner's first call (trace and compilation of its gradient) 1.5× longer."""
     n = h.shape[-1]
     first = {(a, j, l): sum(h[..., a, i] * k[..., i, j, l] for i in range(n))
              for a in range(3) for j in range(n) for l in range(j, n)}
@@ -85,6 +91,23 @@ def contract3_distinct(h, k):
               for a in range(3) for b in range(a, 3) for l in range(n)}
     return jnp.stack([sum(h[..., c, l] * second[(a, b, l)] for l in range(n))
                       for a, b, c in DISTINCT3], -1)
+
+
+@contract3_distinct.defjvp
+def _contract3_distinct_jvp(primals, tangents):
+    # d(h⊗h⊗h k) = U_abc + U_bac + U_cab + h⊗h⊗h dk, U = dh ⊗ h ⊗ h k (k symmetric).
+    h, k = primals
+    dh, dk = tangents
+    u = jnp.sum(dh[..., :, :, None, None] * k[..., None, :, :, :], axis=-3)
+    u = jnp.sum(h[..., None, :, :, None] * u[..., :, None, :, :], axis=-2)
+    u = jnp.sum(h[..., None, None, :, :] * u[..., :, :, None, :], axis=-1)
+    full = u + jnp.swapaxes(u, -3, -2) + jnp.moveaxis(u, -3, -1) + contract3(h, dk)
+    return contract3_distinct(h, k), _distinct(full)
+
+
+def _distinct(t):
+    """The entries :data:`DISTINCT3` of ``t`` (..., 3, 3, 3): (..., 10)."""
+    return jnp.stack([t[..., a, b, c] for a, b, c in DISTINCT3], -1)
 
 
 def congruence(phi, sigma):
