@@ -477,10 +477,18 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
               (sched.ok, RESULTS.too_few_squarings)]
     late = trim_checks(vehicle, a0, trims, durations)
     ok = checks[0][0] & checks[1][0]
-    mean0 = jnp.where(ok, mean0, jnp.nan)
-    cov0 = jnp.where(ok, cov0, jnp.nan)
+    # The scan's carry tied (by an exact zero) to the plan, so that under forward mode
+    # and vmap its tangents are nonzero and batched from the start: JAX's scan rules
+    # then find their carries' pattern at the first trace of the body instead of
+    # retracing it (and the nested scans in it) until the pattern is stable. Measured,
+    # the README tune's first call: tracing 6.2-7.1 s against 7.7-8.9 s; the first
+    # ``jax.grad`` of P_pass 5.6-5.8 against 7.9-9.9 s (fresh processes, alternating).
+    tie = 0.0 * (jnp.sum(velocities) + jnp.sum(durations))
+    mean0 = jnp.where(ok, mean0 + tie, jnp.nan)
+    cov0 = jnp.where(ok, cov0 + tie, jnp.nan)
     means, covs, deltas, _, rates, kappas = scan_events(
-        vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistical)
+        vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistical,
+        jnp.zeros((CORRECTION_SIZE,), mean0.dtype) + tie)
     return sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, (deltas, rates,
                                                                               kappas)
 
