@@ -477,18 +477,10 @@ def _run(vehicle, velocities, durations, num_times, mean0, cov0, squarings, stat
               (sched.ok, RESULTS.too_few_squarings)]
     late = trim_checks(vehicle, a0, trims, durations)
     ok = checks[0][0] & checks[1][0]
-    # The scan's carry tied (by an exact zero) to the plan, so that under forward mode
-    # and vmap its tangents are nonzero and batched from the start: JAX's scan rules
-    # then find their carries' pattern at the first trace of the body instead of
-    # retracing it (and the nested scans in it) until the pattern is stable. Measured,
-    # the README tune's first call: tracing 6.2-7.1 s against 7.7-8.9 s; the first
-    # ``jax.grad`` of P_pass 5.6-5.8 against 7.9-9.9 s (fresh processes, alternating).
-    tie = 0.0 * (jnp.sum(velocities) + jnp.sum(durations))
-    mean0 = jnp.where(ok, mean0 + tie, jnp.nan)
-    cov0 = jnp.where(ok, cov0 + tie, jnp.nan)
+    mean0 = jnp.where(ok, mean0, jnp.nan)
+    cov0 = jnp.where(ok, cov0, jnp.nan)
     means, covs, deltas, _, rates, kappas = scan_events(
-        vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistical,
-        jnp.zeros((CORRECTION_SIZE,), mean0.dtype) + tie)
+        vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistical)
     return sched, (a0, d, w, trims), checks, late, mean0, cov0, means, covs, (deltas, rates,
                                                                               kappas)
 
@@ -607,8 +599,15 @@ def scan_events(vehicle, trims, a0, d, velocities, sched, mean0, cov0, statistic
     xs = jax.tree.map(lambda v: v.reshape((-1, group) + v.shape[1:]), xs)
     if delta0 is None:
         delta0 = jnp.zeros((CORRECTION_SIZE,), mean0.dtype)
+    # The carry tied (by an exact zero) to the plan, so that under forward mode and vmap
+    # its tangents are nonzero and batched from the start: JAX's scan rules then find
+    # the carries' pattern at the first trace of the body instead of retracing it (and
+    # the scans nested in it) until the pattern is stable. Measured, the README tune's
+    # first call: tracing 6.2-7.1 s against 7.7-8.9 s; the first ``jax.grad`` of P_pass
+    # 5.6-5.8 against 7.9-9.9 s (fresh processes, alternating).
+    tie = 0.0 * (jnp.sum(velocities) + jnp.sum(sched.h))
     (_, _, corr_end), (means, covs, deltas, rates, kappas) = jax.lax.scan(
-        group_step, (mean0, cov0, delta0), xs)
+        group_step, (mean0 + tie, cov0 + tie, delta0 + tie), xs)
     kappas = kappas.reshape((-1, 5, 5, 5))[:events]
     means = means.reshape((-1, 6))[:events]
     covs = covs.reshape((-1, covs.shape[-1]))[:events]
