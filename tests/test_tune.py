@@ -50,20 +50,26 @@ def test_tunes_the_paper_plan_to_a_local_optimum(tank, paper):
         return jnp.stack([lf - np.log1p(-0.95), jnp.sum((end - GOAL) ** 2) - 0.04])
 
     x0 = np.stack([vel[:, 0], vel[:, 2], dur], -1).ravel()
-    res = minimize(lambda x: x.reshape(3, 3)[:, 2].sum(), x0, method="trust-constr",
-                   jac=lambda x: np.tile([0.0, 0.0, 1.0], 3),
-                   bounds=[(0.05, 0.5), (-0.4, 0.4), (0.5, 30.0)] * 3,
-                   constraints=[NonlinearConstraint(
-                       jax.jit(constraints), -np.inf, 0.0,
-                       jac=jax.jit(jax.jacrev(constraints)))],
-                   options={"maxiter": 1000, "xtol": 1e-10, "initial_tr_radius": 0.1})
-    # Only a feasible end point is a counterexample: after 100 iterations trust-constr
-    # stopped infeasible (its end 0.6 m from the goal, 0.2 m allowed), which made the
-    # comparison void; with the Edgeworth law of the rates (2026-12-21) and its default
-    # first radius (1) it stopped after 1000 iterations 0.385 infeasible, with 0.1
-    # feasible at 9.62 s (the tuned plan: 8.94 s; SLSQP from it stays there).
-    assert res.constr_violation <= 1e-6, res.constr_violation
-    assert res.x.reshape(3, 3)[:, 2].sum() >= float(tuned.total_duration) * (1 - 2e-3)
+    ends = []
+    for radius in (0.1, 0.01):
+        res = minimize(lambda x: x.reshape(3, 3)[:, 2].sum(), x0, method="trust-constr",
+                       jac=lambda x: np.tile([0.0, 0.0, 1.0], 3),
+                       bounds=[(0.05, 0.5), (-0.4, 0.4), (0.5, 30.0)] * 3,
+                       constraints=[NonlinearConstraint(
+                           jax.jit(constraints), -np.inf, 0.0,
+                           jac=jax.jit(jax.jacrev(constraints)))],
+                       options={"maxiter": 1000, "xtol": 1e-10, "initial_tr_radius": radius})
+        if res.constr_violation <= 1e-6:
+            ends.append(res.x.reshape(3, 3)[:, 2].sum())
+    # Only a feasible end point is a counterexample, so at least one of the two first
+    # radii must end feasible: after 100 iterations trust-constr stopped infeasible (its
+    # end 0.6 m from the goal, 0.2 m allowed), which made the comparison void; with the
+    # Edgeworth law of the rates (2026-12-21) and its default first radius (1) it stopped
+    # after 1000 iterations 0.385 infeasible, with 0.1 feasible at 9.62 s (the tuned
+    # plan: 8.94 s; SLSQP from it stays there). From a result on the goal's bound by
+    # +6·10⁻¹⁶ (2026-12-25), 0.1 stopped 1.1·10⁻³ infeasible and 0.01 feasible at 9.73 s.
+    assert ends, "trust-constr ended infeasible from both first radii"
+    assert min(ends) >= float(tuned.total_duration) * (1 - 2e-3)
 
 
 @pytest.mark.slow
@@ -153,6 +159,32 @@ def test_the_programs_jacobian_by_either_mode_and_by_central_differences(tank, p
     steps = np.eye(z.shape[1]) * eps
     numeric = ((reverse(z + steps)[2] - reverse(z - steps)[2]) / (2 * eps)).T
     np.testing.assert_allclose(jac, numeric, rtol=1e-4, atol=1e-6 * np.abs(jac).max())
+
+
+def test_tunes_past_other_obstacles_share_the_moments_program(tank, paper, monkeypatch):
+    """A single start's two programs: the moments' (with their tangents) does not see the
+    obstacles, so a tune past other obstacles of the same plan shape reuses it and
+    compiles only the estimator's; its result is bit for bit that of a tune that
+    compiled both afresh. The estimator's program goes without LLVM optimisation only
+    where it is small (edges times instants)."""
+    from uncertainty_jax import _tune
+
+    monkeypatch.setattr(_tune, "_TANGENTS", {})
+    monkeypatch.setattr(_tune, "_SINGLE_START", {})
+    box = uj.Polygon([[3.6, 0.9], [4.2, 0.9], [4.2, 1.5], [3.6, 1.5]])
+    uj.tune_plan(tank, paper, [WALL], GOAL, 0.2, 0.95, steps=2)
+    shared, info = uj.tune_plan(tank, paper, [box], GOAL, 0.2, 0.95, steps=2)
+    assert len(_tune._TANGENTS) == 1 and len(_tune._SINGLE_START) == 2
+    _tune._TANGENTS.clear()
+    _tune._SINGLE_START.clear()
+    fresh, again = uj.tune_plan(tank, paper, [box], GOAL, 0.2, 0.95, steps=2)
+    np.testing.assert_array_equal(np.asarray(fresh.velocities), np.asarray(shared.velocities))
+    np.testing.assert_array_equal(np.asarray(fresh.durations), np.asarray(shared.durations))
+    assert again["p_pass"] == info["p_pass"] and np.isfinite(info["p_pass"])
+    assert _tune._edge_instants([WALL], 151) == 151
+    assert _tune._edge_instants([box, uj.Circle([0.0, 0.0], 1.0)], 10) == (4 + 32) * 10
+    assert _tune._edge_instants([box, WALL], 151) <= _tune.QUICK_FINISH_WORK
+    assert _tune._edge_instants([uj.Circle([0.0, 0.0], 1.0)], 151) > _tune.QUICK_FINISH_WORK
 
 
 @pytest.mark.slow

@@ -44,6 +44,15 @@ def compiler_options_for(version) -> dict:
 #: The options :func:`jit` passes to ``jax.jit`` with the installed jaxlib.
 COMPILER_OPTIONS = compiler_options_for(jaxlib.__version__)
 
+#: Options added (``Lowered.compile(compiler_options=...)``) for a program that is cheap
+#: to run and dear to compile: no LLVM optimisation (``xla_backend_optimization_level``,
+#: a ``DebugOptions`` field of every XLA backend). Used for the single-start tuner's
+#: estimator gradient where it is small (:func:`._tune._compile_single_start`: a wall's
+#: compiled in 2.3 against 4.2 s and ran 6 against 2.6 ms a call, of the 20-30 ms of the
+#: tuner's whole call). Not for the library's main programs: the moments' ran 4.5-5×
+#: slower so.
+QUICK_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0}
+
 
 def jit(fun=None, **kwargs):
     """``jax.jit(fun, **kwargs)``, compiled with :data:`COMPILER_OPTIONS` where JAX allows

@@ -18,8 +18,8 @@ start whose mean path runs through an obstacle is still steered out. The constra
 and their Jacobians come from jitted programs: for a batch, one program vmapped over
 the starts, the risk's gradient by reverse mode (:func:`_evaluate`); for a single
 start, forward mode through the moments and reverse mode through the estimator, as two
-programs that XLA compiles side by side (:func:`_tangents`, :func:`_finish`: a shorter
-first call); forward mode through the closed-form end pose; scipy's SLSQP (Kraft's sequential least
+programs compiled side by side, the second without LLVM optimisation
+(:func:`_tangents`, :func:`_finish`: a shorter first call); forward mode through the closed-form end pose; scipy's SLSQP (Kraft's sequential least
 squares QP) solves the problem on the host from each start, on the objective scaled by
 ``OBJECTIVE_SCALE`` (its Hessian estimate starts at I, so that its first step spans a
 tenth of the box, not all of it). An infeasible start is first restored: L-BFGS-B on
@@ -56,7 +56,7 @@ from ._plan import Plan, arc, compose, start_poses
 from ._risk import grid_process, pass_batched, split_finish, split_tangents
 from ._dynamics import dtype_of
 from ._model import check_vehicle
-from ._jit import jit
+from ._jit import QUICK_COMPILE_OPTIONS, jit
 
 #: Slack on the constraints when a result is called feasible: P_pass may fall short of
 #: ``min_pass`` by this much, the goal distance may exceed its tolerance by this fraction.
@@ -184,13 +184,35 @@ def _finish(z, tangents, obstacles, goal, heading, lo, hi, sway, t0, logit_allow
 _SINGLE_START = {}
 _SINGLE_START_LOCK = threading.Lock()
 
+#: Compiled :func:`_tangents` programs with their outputs' shapes, by
+#: :func:`_abstract_key` of their arguments: the moments do not see the obstacles, the
+#: goal or the heading, so tunes that differ only there share the program.
+_TANGENTS = {}
+
+
+#: The most edge-instants (the obstacles' edges times the grid's instants) for which
+#: the single start's estimator program is compiled without LLVM optimisation
+#: (:func:`_compile_single_start`): a wall (1 edge), a box or a wall and a triangle (4)
+#: at 151 instants are below it, a disc (32) is not.
+QUICK_FINISH_WORK = 2000
+
+
+def _edge_instants(obstacles, num_times):
+    """The obstacles' edges (a wall's one, a region's sides) times ``num_times``."""
+    edges = sum(1 if not ob.closed else jax.eval_shape(ob.boundary).shape[0]
+                for ob in obstacles)
+    return edges * num_times
+
+
+def _abstract_key(*trees):
+    """The tree structure, shapes and dtypes of ``trees``: what a program is traced for."""
+    leaves, tree = jax.tree.flatten(trees)
+    return tree, tuple((np.shape(x), np.asarray(x).dtype.str) for x in leaves)
+
 
 def _single_start_programs(key, z, consts, static, sway, t0):
     """The compiled ``(tangents, finish)`` programs of a single start for the shapes of
-    ``key``: on first use both are traced and lowered, then compiled at once on two
-    threads by :func:`_compile_single_start` (XLA compiles each mostly on one core: the
-    README tune's first call took 13.8–16.4 s as one program of both halves, 11.4–15.1 s
-    so; ``benchmarks/README.md``)."""
+    ``key``, made on first use by :func:`_compile_single_start`."""
     with _SINGLE_START_LOCK:
         if key not in _SINGLE_START:
             _SINGLE_START[key] = _compile_single_start(z, consts, static, sway, t0)
@@ -198,16 +220,40 @@ def _single_start_programs(key, z, consts, static, sway, t0):
 
 
 def _compile_single_start(z, consts, static, sway, t0):
-    """Both single-start programs traced and lowered in turn, then compiled side by side."""
+    """Both single-start programs, pipelined on two threads: :func:`_tangents` is traced
+    and lowered (unless :data:`_TANGENTS` has it), then compiled on a worker while this
+    thread traces and lowers :func:`_finish`, which is then compiled beside it (XLA
+    releases the GIL).
+
+    Where the estimator is small (at most :data:`QUICK_FINISH_WORK` edge-instants, the
+    obstacles' edges times the grid's), :func:`_finish` is compiled with
+    :data:`._jit.QUICK_COMPILE_OPTIONS`, without LLVM optimisation: it then compiles in
+    2.2-2.6 s against 4.2-6.4 s and runs in 6-7 ms against 2-3 ms of a call's 20-30 ms
+    (a wall or a box at 151 times; ``benchmarks/README.md``). A larger one keeps the
+    full optimisation (a disc, a 32-gon: 31 against 8-10 ms a call, which a tune's
+    100-200 calls do not repay). :func:`_tangents`, most of a call's time, always keeps
+    it."""
     c = consts
-    first = _tangents.lower(z, c["vehicle"], c["lo"], c["hi"], sway,
-                            squarings=static["squarings"], num_times=static["num_times"])
-    second = _finish.lower(z, first.out_info, c["obstacles"], c["goal"], c["heading"],
-                           c["lo"], c["hi"], sway, t0, c["logit_allowed"], c["tol2"],
-                           c["heading_scale"], num_times=static["num_times"],
-                           has_heading=static["has_heading"])
+    args = (z, c["vehicle"], c["lo"], c["hi"], sway)
+    statics = dict(squarings=static["squarings"], num_times=static["num_times"])
+    tangents_key = (_abstract_key(args), tuple(sorted(statics.items())))
     with ThreadPoolExecutor(max_workers=2, thread_name_prefix="tune-compile") as pool:
-        return tuple(pool.map(lambda lowered: lowered.compile(), (first, second)))
+        if tangents_key in _TANGENTS:
+            first, out_info = _TANGENTS[tangents_key]
+        else:
+            lowered = _tangents.lower(*args, **statics)
+            first, out_info = pool.submit(lowered.compile), lowered.out_info
+        second = _finish.lower(z, out_info, c["obstacles"], c["goal"], c["heading"],
+                               c["lo"], c["hi"], sway, t0, c["logit_allowed"], c["tol2"],
+                               c["heading_scale"], num_times=static["num_times"],
+                               has_heading=static["has_heading"])
+        quick = _edge_instants(c["obstacles"], static["num_times"]) <= QUICK_FINISH_WORK
+        second = (pool.submit(second.compile, compiler_options=QUICK_COMPILE_OPTIONS)
+                  if quick else pool.submit(second.compile))
+        if tangents_key not in _TANGENTS:
+            first = first.result()
+            _TANGENTS[tangents_key] = first, out_info
+        return first, second.result()
 
 
 def _run_single(programs, z, consts, sway, t0):
@@ -485,9 +531,7 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
 
 def _shape_key(consts, static, num_maneuvers):
     """What decides which compiled program a tune runs, short of its number of rows."""
-    leaves, tree = jax.tree.flatten(consts)
-    return (tree, tuple((np.shape(x), np.asarray(x).dtype.str) for x in leaves),
-            tuple(sorted(static.items())), num_maneuvers)
+    return _abstract_key(consts), tuple(sorted(static.items())), num_maneuvers
 
 
 class _Lockstep:
