@@ -187,8 +187,37 @@ def test_tunes_past_other_obstacles_share_the_moments_program(tank, paper, monke
     assert _tune._edge_instants([uj.Circle([0.0, 0.0], 1.0)], 151) > _tune.QUICK_FINISH_WORK
 
 
+def test_on_a_cpu_a_batchs_rows_are_the_single_tunes(tank, paper):
+    """On a CPU every start of a batch goes alone through the single start's programs
+    (``_tune.rows_batched``): each result is exactly that of :func:`tune_plan` from it."""
+    import jax
+
+    from uncertainty_jax import _tune
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("the rows alone are a CPU's way")
+    assert not _tune.rows_batched()
+    vel, dur = np.asarray(paper.velocities), np.asarray(paper.durations)
+    starts = uj.Plan(np.stack([vel, vel * np.array([1.1, 1.0, 0.9])]), np.stack([dur, dur * 0.8]))
+    tuned, info = uj.tune_plans(tank, starts, [WALL], GOAL, 0.2, 0.95, steps=3)
+    for b in range(2):
+        one, one_info = uj.tune_plan(tank, uj.Plan(starts.velocities[b], starts.durations[b]),
+                                     [WALL], GOAL, 0.2, 0.95, steps=3)
+        np.testing.assert_array_equal(np.asarray(tuned.velocities[b]),
+                                      np.asarray(one.velocities))
+        np.testing.assert_array_equal(np.asarray(tuned.durations[b]), np.asarray(one.durations))
+        assert info["iterations"][b] == one_info["iterations"]
+        assert info["p_pass"][b] == one_info["p_pass"]
+
+
 @pytest.mark.slow
-def test_many_starts_in_one_call_and_an_infeasible_goal(tank, paper):
+@pytest.mark.parametrize("batched", [False, True], ids=["rows alone", "batched rows"])
+def test_many_starts_in_one_call_and_an_infeasible_goal(tank, paper, batched, monkeypatch):
+    """Both ways of answering a round: the rows alone through the single start's programs
+    (a CPU's), and the batched program (an accelerator's, forced here)."""
+    from uncertainty_jax import _tune
+
+    monkeypatch.setattr(_tune, "rows_batched", lambda: batched)
     vel = np.asarray(paper.velocities)
     starts = uj.Plan(np.stack([vel, vel * np.array([1.1, 1.0, 0.9])]),
                      np.stack([np.asarray(paper.durations), np.asarray(paper.durations) * 0.8]))
@@ -209,6 +238,9 @@ def test_many_starts_in_one_call_and_an_infeasible_goal(tank, paper):
         assert one_info["converged"] and info["converged"][b]
         assert info["objective"][b] == pytest.approx(one_info["objective"], rel=1e-6)
         assert float(tuned.total_duration[b]) == pytest.approx(info["objective"][b])
+        if not batched:  # the same programs as the single tune's: the same plan, exactly
+            np.testing.assert_array_equal(np.asarray(tuned.durations[b]),
+                                          np.asarray(one.durations))
     # 45 m away at most 0.5 m/s for 3 x 30 s: unreachable. The least-violating plan comes
     # back, flagged, finite, within its bounds; nothing raises.
     far, far_info = uj.tune_plan(tank, paper, [WALL], [60.0, 0.0], 0.2, 0.95, steps=40)
