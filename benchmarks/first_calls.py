@@ -12,6 +12,8 @@ Cases (float64 unless ``--dtype``; the paper plan (48), the Table I wall):
 - ``fwd``: ``uj.pass_probability(vehicle, plan, [wall])``, the defaults;
 - ``grad``: ``jax.grad`` of its ``log_failure=True`` form in the durations;
 - ``tune``: the README's ``uj.tune_plan`` (the paper plan to its end point past a wall);
+- ``tunes``: ``uj.tune_plans`` of the same problem from 4 starts (the paper plan, its
+  speeds and yaw rates scaled by 1.1 and 0.9, its durations by 0.8 and 1.2);
 - ``library``: the README's ``ManeuverLibrary.pass_probability`` of all 9³ sequences.
 
 With ``--cache DIR``, every process uses JAX's persistent compilation cache in ``DIR``
@@ -34,7 +36,7 @@ import subprocess
 import sys
 import time
 
-CASES = ("propagate", "fwd", "grad", "tune", "library")
+CASES = ("propagate", "fwd", "grad", "tune", "tunes", "library")
 EVENTS = {"trace": "/jax/core/compile/jaxpr_trace_duration",
           "lower": "/jax/core/compile/jaxpr_to_mlir_module_duration",
           "xla": "/jax/core/compile/backend_compile_duration"}
@@ -82,6 +84,18 @@ def child(case, dtype_name):
             tuned, info = uj.tune_plan(vehicle, plan, [uj.Segment([4.455, 0.0], [4.455, 2.5])],
                                        goal=[1.315, 3.957], goal_tolerance=0.2, min_pass=0.95)
             return tuned.durations
+    elif case == "tunes":
+        scale = np.array([[1.0, 1.0, 1.0], [1.1, 1.0, 0.9], [1.0, 1.0, 1.0], [0.9, 1.0, 1.1]],
+                         dtype)
+        starts = uj.Plan(velocities[None] * scale[:, None, :],
+                         durations[None] * np.array([1.0, 0.8, 1.2, 1.0], dtype)[:, None])
+
+        def call():
+            tuned, info = uj.tune_plans(vehicle, starts, [uj.Segment([4.455, 0.0],
+                                                                     [4.455, 2.5])],
+                                        goal=[1.315, 3.957], goal_tolerance=0.2,
+                                        min_pass=0.95)
+            return tuned.durations[info["best"]]
     elif case == "library":
         trims = np.array([[u, 0.0, r] for u in (0.2, 0.3, 0.4) for r in (-0.25, 0.0, 0.25)],
                          dtype)

@@ -188,15 +188,16 @@ def test_tunes_past_other_obstacles_share_the_moments_program(tank, paper, monke
 
 
 def test_on_a_cpu_a_batchs_rows_are_the_single_tunes(tank, paper):
-    """On a CPU every start of a batch goes alone through the single start's programs
-    (``_tune.rows_batched``): each result is exactly that of :func:`tune_plan` from it."""
+    """On a CPU every start of a small batch goes alone through the single start's
+    programs (``_tune.rows_batched``): each result is exactly that of :func:`tune_plan`
+    from it."""
     import jax
 
     from uncertainty_jax import _tune
 
     if jax.default_backend() != "cpu":
         pytest.skip("the rows alone are a CPU's way")
-    assert not _tune.rows_batched()
+    assert not _tune.rows_batched(2) and _tune.rows_batched(_tune.WORKERS * _tune.MAX_ROWS)
     vel, dur = np.asarray(paper.velocities), np.asarray(paper.durations)
     starts = uj.Plan(np.stack([vel, vel * np.array([1.1, 1.0, 0.9])]), np.stack([dur, dur * 0.8]))
     tuned, info = uj.tune_plans(tank, starts, [WALL], GOAL, 0.2, 0.95, steps=3)
@@ -217,7 +218,7 @@ def test_many_starts_in_one_call_and_an_infeasible_goal(tank, paper, batched, mo
     (a CPU's), and the batched program (an accelerator's, forced here)."""
     from uncertainty_jax import _tune
 
-    monkeypatch.setattr(_tune, "rows_batched", lambda: batched)
+    monkeypatch.setattr(_tune, "rows_batched", lambda count: batched)
     vel = np.asarray(paper.velocities)
     starts = uj.Plan(np.stack([vel, vel * np.array([1.1, 1.0, 0.9])]),
                      np.stack([np.asarray(paper.durations), np.asarray(paper.durations) * 0.8]))

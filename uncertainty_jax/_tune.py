@@ -30,13 +30,13 @@ being thrown across the box.
 
 The starts run in lockstep: each start's SLSQP runs in its own host thread, and its
 requests for the constraints at a new point wait until every start still running has
-asked (or finished); then they are all answered: on an accelerator by one batched call
-of the program, on a CPU row by row through the single start's programs on a thread
-pool (:func:`rows_batched`). So ``B`` starts cost one compilation and as many rounds as
-the longest start asks for points. On this 2-core CPU a row of the 8-row batch cost
-most of a single start's call (16 against 19 ms), so a large batch is made affordable
-by successive halving instead (``prune``): after 6 and 12 rounds only the best
-quarter, then the best two, of the starts go on.
+asked (or finished); then they are all answered: by one batched call of the program,
+or (on a CPU, for fewer starts than fill its cores with batches) row by row through the
+single start's programs on a thread pool (:func:`rows_batched`). So ``B`` starts cost
+one compilation and as many rounds as the longest start asks for points. On this
+2-core CPU a row of the 8-row batch cost most of a single start's call (16 against
+19 ms), so a large batch is made affordable by successive halving instead (``prune``):
+after 6 and 12 rounds only the best quarter, then the best two, of the starts go on.
 """
 
 from __future__ import annotations
@@ -75,18 +75,21 @@ MAX_ROWS = 8
 WORKERS = os.cpu_count() or 1
 
 
-def rows_batched() -> bool:
-    """Whether :func:`tune_plans` answers a round's requests through the batched program
-    (:func:`_evaluate`, the rows vmapped, in chunks of ``MAX_ROWS``), as on an
-    accelerator; on a CPU (False) every row goes alone through the single start's two
-    programs (:func:`_tangents`, :func:`_finish`), ``WORKERS`` rows at once on a thread
-    pool. On this project's 2-core CPU the rows alone were faster at every batch size
-    measured and compile in a fraction of the time (7 starts of three
-    ``benchmarks/tuning.py`` scenarios: first calls 18.7, 24.9, 27.5 s against 42.9,
-    48.0, 60.2 s, later calls 9.6, 15.8, 14.5 s against 14.4, 18.2, 36.9 s; 32 starts,
-    pruned: 17.8 and 8.4 s against 41.7 and 9.1 s): XLA:CPU runs each small program on
-    one core, so a batch of 8 rows ran on one core where the rows alone take both."""
-    return jax.default_backend() != "cpu"
+def rows_batched(count: int) -> bool:
+    """Whether :func:`tune_plans` answers the rounds of ``count`` starts through the
+    batched program (:func:`_evaluate`, the rows vmapped, in chunks of ``MAX_ROWS``), as
+    on an accelerator; otherwise (a CPU, with fewer than ``WORKERS * MAX_ROWS`` starts)
+    every row goes alone through the single start's two programs (:func:`_tangents`,
+    :func:`_finish`), ``WORKERS`` rows at once on a thread pool.
+
+    XLA:CPU runs each of these small programs on one core, so a round of the batched
+    program keeps every core busy only with at least ``WORKERS`` chunks. Measured on this
+    project's 2-core CPU (``benchmarks/README.md``, 2026-12-25): 7 starts of three
+    ``benchmarks/tuning.py`` scenarios, the rows alone against batched, first calls 18.7,
+    24.9, 27.5 s against 42.9, 48.0, 60.2 s, later calls 9.6, 15.8, 14.5 s against 14.4,
+    18.2, 36.9 s; but 32 starts of the README problem (pruned), 6.3× one start's time
+    alone against 2.7× batched."""
+    return jax.default_backend() != "cpu" or count >= WORKERS * MAX_ROWS
 #: Successive halving (``prune``): by default for batches of at least this many starts;
 #: after PRUNE_ROUNDS[i] rounds only the best PRUNE_KEEP[i] of the starts (a fraction
 #: below 1 of the batch, or a number) go on, ranked by their best point's total time
@@ -347,14 +350,15 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     docstring (SLSQP on the jitted constraint program); every result, and the best.
 
     The starts run in lockstep (module docstring): their requests are answered once
-    per round. On a CPU every row goes alone through the single start's two programs,
-    compiled once (per obstacle list's shape) for all the starts, ``WORKERS`` rows at a
-    time on a thread pool; on an accelerator through one compiled program, vmapped over
-    the starts padded to a power of two of at most ``MAX_ROWS`` (1, 2, 4 or 8 rows;
-    each size compiles once per obstacle list's shape), in chunks of its rows for larger
-    batches (:func:`rows_batched`, with the measurements). A batch is cheaper than a
-    loop of :func:`tune_plan` by what the threads or the vectorised rows gain; what
-    makes a large batch affordable is ``prune``.
+    per round. On a CPU, with fewer than ``WORKERS * MAX_ROWS`` starts, every row goes
+    alone through the single start's two programs, compiled once (per obstacle list's
+    shape) for all the starts, ``WORKERS`` rows at a time on a thread pool; otherwise
+    through one compiled program, vmapped over the starts padded to a power of two of at
+    most ``MAX_ROWS`` (1, 2, 4 or 8 rows; each size compiles once per obstacle list's
+    shape), in chunks of its rows for larger batches (:func:`rows_batched`, with the
+    measurements). A batch is cheaper than a loop of :func:`tune_plan` by what the
+    threads or the vectorised rows gain; what makes a large batch affordable is
+    ``prune``.
 
     **Pruning** (successive halving: K. Jamieson & A. Talwalkar, *Non-stochastic best arm
     identification and hyperparameter optimization*, AISTATS 2016). After
@@ -523,8 +527,8 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     # than it saves within one call (benchmarks/README.md).
     shape_key = _shape_key(consts, static, m)
     tail = max(1, rows // 4) if rows >= 4 and shape_key in _SINGLE_START else 0
-    if not rows_batched():
-        tail = count  # every round row by row (rows_batched)
+    if not rows_batched(count):
+        tail = count  # every round row by row
     show = count >= 8 if progress is None else bool(progress)
     with progress_bar(count, show, desc="tune_plans", unit="start") as bar, \
             ThreadPoolExecutor(max_workers=WORKERS, thread_name_prefix="tune_plans-eval") \
