@@ -15,12 +15,15 @@ The problem, in the box-normalised variables ``z = (x − lo)/(hi − lo) ∈ [0
 constraint is flat), the end pose the exact reference's. The logit is ``log(1 − P_pass)``
 near ``P_pass = 1`` and ``−log P_pass`` near 0, where ``log(1 − P_pass)`` is flat: a
 start whose mean path runs through an obstacle is still steered out. The constraints
-and their Jacobians come from jitted programs: for a batch, one program vmapped over
-the starts, the risk's gradient by reverse mode (:func:`_evaluate`); for a single
-start, forward mode through the moments and reverse mode through the estimator, as two
-programs compiled side by side, the second without LLVM optimisation
-(:func:`_tangents`, :func:`_finish`: a shorter first call); forward mode through the closed-form end pose; scipy's SLSQP (Kraft's sequential least
-squares QP) solves the problem on the host from each start, on the objective scaled by
+and their Jacobians come from jitted programs: for a large batch, one program vmapped
+over the starts, the risk's gradient by reverse mode (:func:`_evaluate`,
+:func:`rows_batched`); for a single start (and each row of a small batch on a CPU),
+forward mode through the moments and reverse mode through the estimator, as two
+programs compiled side by side (:func:`_tangents`, :func:`_finish`: a shorter first
+call; the first shared by tunes past other obstacles, the second compiled without LLVM
+optimisation where it is small, :func:`_compile_single_start`); forward mode through
+the closed-form end pose; scipy's SLSQP (Kraft's sequential least squares QP) solves
+the problem on the host from each start, on the objective scaled by
 ``OBJECTIVE_SCALE`` (its Hessian estimate starts at I, so that its first step spans a
 tenth of the box, not all of it). An infeasible start is first restored: L-BFGS-B on
 its squared violation ``Σ max(c + margin, 0)²`` until that is zero, a margin inside the
@@ -73,23 +76,6 @@ KKT_RADIUS = 1e-4
 MAX_ROWS = 8
 #: Threads that evaluate a round's chunks of rows (and its stragglers) at once: the cores.
 WORKERS = os.cpu_count() or 1
-
-
-def rows_batched(count: int) -> bool:
-    """Whether :func:`tune_plans` answers the rounds of ``count`` starts through the
-    batched program (:func:`_evaluate`, the rows vmapped, in chunks of ``MAX_ROWS``), as
-    on an accelerator; otherwise (a CPU, with fewer than ``WORKERS * MAX_ROWS`` starts)
-    every row goes alone through the single start's two programs (:func:`_tangents`,
-    :func:`_finish`), ``WORKERS`` rows at once on a thread pool.
-
-    XLA:CPU runs each of these small programs on one core, so a round of the batched
-    program keeps every core busy only with at least ``WORKERS`` chunks. Measured on this
-    project's 2-core CPU (``benchmarks/README.md``, 2026-12-25): 7 starts of three
-    ``benchmarks/tuning.py`` scenarios, the rows alone against batched, first calls 18.7,
-    24.9, 27.5 s against 42.9, 48.0, 60.2 s, later calls 9.6, 15.8, 14.5 s against 14.4,
-    18.2, 36.9 s; but 32 starts of the README problem (pruned), 6.3× one start's time
-    alone against 2.7× batched."""
-    return jax.default_backend() != "cpu" or count >= WORKERS * MAX_ROWS
 #: Successive halving (``prune``): by default for batches of at least this many starts;
 #: after PRUNE_ROUNDS[i] rounds only the best PRUNE_KEEP[i] of the starts (a fraction
 #: below 1 of the batch, or a number) go on, ranked by their best point's total time
@@ -196,6 +182,23 @@ def _finish(z, tangents, obstacles, goal, heading, lo, hi, sway, t0, logit_allow
     return vmap_rows(one)(z, tangents, sway, t0)
 
 
+def rows_batched(count: int) -> bool:
+    """Whether :func:`tune_plans` answers the rounds of ``count`` starts through the
+    batched program (:func:`_evaluate`, the rows vmapped, in chunks of ``MAX_ROWS``), as
+    on an accelerator; otherwise (a CPU, with fewer than ``WORKERS * MAX_ROWS`` starts)
+    every row goes alone through the single start's two programs (:func:`_tangents`,
+    :func:`_finish`), ``WORKERS`` rows at once on a thread pool.
+
+    XLA:CPU runs each of these small programs on one core, so a round of the batched
+    program keeps every core busy only with at least ``WORKERS`` chunks. Measured on this
+    project's 2-core CPU (``benchmarks/README.md``, 2026-12-25): 7 starts of three
+    ``benchmarks/tuning.py`` scenarios, the rows alone against batched, first calls 18.7,
+    24.9, 27.5 s against 42.9, 48.0, 60.2 s, later calls 9.6, 15.8, 14.5 s against 14.4,
+    18.2, 36.9 s; but 32 starts of the README problem (pruned), 6.3× one start's time
+    alone against 2.7× batched."""
+    return jax.default_backend() != "cpu" or count >= WORKERS * MAX_ROWS
+
+
 #: Compiled single-start programs, ``(tangents, finish)``, by :func:`_shape_key` (the
 #: shapes whose one-row programs this process has; its lock keeps threads from compiling
 #: one twice).
@@ -255,8 +258,9 @@ def _compile_single_start(z, consts, static, sway, t0):
     args = (z, c["vehicle"], c["lo"], c["hi"], sway)
     statics = dict(squarings=static["squarings"], num_times=static["num_times"])
     tangents_key = (_abstract_key(args), tuple(sorted(statics.items())))
+    cached = tangents_key in _TANGENTS
     with ThreadPoolExecutor(max_workers=2, thread_name_prefix="tune-compile") as pool:
-        if tangents_key in _TANGENTS:
+        if cached:
             first, out_info = _TANGENTS[tangents_key]
         else:
             lowered = _tangents.lower(*args, **statics)
@@ -268,7 +272,7 @@ def _compile_single_start(z, consts, static, sway, t0):
         quick = _edge_instants(c["obstacles"], static["num_times"]) <= QUICK_FINISH_WORK
         second = (pool.submit(second.compile, compiler_options=QUICK_COMPILE_OPTIONS)
                   if quick else pool.submit(second.compile))
-        if tangents_key not in _TANGENTS:
+        if not cached:
             first = first.result()
             _TANGENTS[tangents_key] = first, out_info
         return first, second.result()
