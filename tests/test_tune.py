@@ -331,6 +331,73 @@ def test_kkt_residual_over_the_gradients_near_a_kink():
     assert _kkt_residual(evaluate, inside, [left]) == pytest.approx(0.6)
 
 
+def _bowl(z):
+    """minimise z₂ subject to (z₀ − ½)² + (z₁ − ½)² + 0.3 − z₂ <= 0 (optimum (½, ½, 0.3)),
+    as ``_solve``'s ``evaluate``; P_pass ≈ 1 and the end on the goal, so that every
+    iterate is judged feasible by those and the constraint is SLSQP's."""
+    c = (z[0] - 0.5) ** 2 + (z[1] - 0.5) ** 2 + 0.3 - z[2]
+    jac = np.array([[2 * (z[0] - 0.5), 2 * (z[1] - 0.5), -1.0]])
+    return z[2], np.array([0.0, 0.0, 1.0]), np.array([c]), jac, -50.0, np.zeros(3)
+
+
+def _wavy_bowl(z):
+    """:func:`_bowl` with a ripple on its constraint: SLSQP needs 15 iterations to meet
+    its own test from (0.05, 0.95, 1)."""
+    f, g, c, jac, lf, end = _bowl(z)
+    s0, s1, c0, c1 = np.sin(6 * z[0]), np.sin(6 * z[1]), np.cos(6 * z[0]), np.cos(6 * z[1])
+    return f, g, c + 0.05 * s0 * s1, jac + np.array([[0.3 * c0 * s1, 0.3 * s0 * c1, 0.0]]), \
+        lf, end
+
+
+def _solve_bowl(evaluate=_bowl, z0=(0.2, 0.8, 0.9), steps=100):
+    from scipy.optimize import minimize
+
+    from uncertainty_jax._tune import _solve
+    return _solve(minimize, evaluate, np.array(z0), steps, np.zeros(3), np.ones(3),
+                  np.zeros(1), np.zeros(2), 1.0, 0.5, None, None)
+
+
+def test_solve_ends_at_the_first_iterate_within_the_kkt_tolerance():
+    """The tune ends at a feasible iterate whose KKT residual is within KKT_TOLERANCE:
+    there it is at the analytic optimum, in fewer iterations than SLSQP needs to meet
+    its own test (run alone on the same functions, the reference)."""
+    from scipy.optimize import minimize
+
+    from uncertainty_jax._tune import KKT_TOLERANCE, OBJECTIVE_SCALE
+
+    out = _solve_bowl()
+    assert out["message"].startswith("converged") and out["converged"]
+    assert out["kkt_residual"] <= KKT_TOLERANCE
+    np.testing.assert_allclose(out["durations"], [0.3], atol=1e-4)
+    np.testing.assert_allclose(out["velocities"][0, [0, 2]], [0.5, 0.5], atol=1e-3)
+    alone = minimize(lambda z: OBJECTIVE_SCALE * _bowl(z)[0], np.array([0.2, 0.8, 0.9]),
+                     jac=lambda z: OBJECTIVE_SCALE * _bowl(z)[1], method="SLSQP",
+                     bounds=[(0, 1)] * 3, options={"ftol": 1e-10 * OBJECTIVE_SCALE},
+                     constraints=[{"type": "ineq", "fun": lambda z: -_bowl(z)[2],
+                                   "jac": lambda z: -_bowl(z)[3]}])
+    assert alone.success and out["iterations"] <= alone.nit
+    np.testing.assert_allclose(alone.x, [0.5, 0.5, 0.3], atol=1e-6)
+
+
+def test_solve_ends_after_acceptable_iterates_and_says_not_converged(monkeypatch):
+    """Where the KKT residual stays above KKT_TOLERANCE but within ACCEPTABLE_KKT (as
+    SLSQP's line search stalls at a kink), the tune ends after ACCEPTABLE_ITERATIONS
+    successive feasible iterates, with that message, and is not reported converged."""
+    from uncertainty_jax import _tune
+
+    stalled = 0.5 * (_tune.KKT_TOLERANCE + _tune.ACCEPTABLE_KKT)
+    monkeypatch.setattr(_tune, "_kkt_residual", lambda *a, **k: stalled)
+    out = _solve_bowl(_wavy_bowl, (0.05, 0.95, 1.0))
+    assert out["message"].startswith("acceptable")
+    assert out["iterations"] == _tune.ACCEPTABLE_ITERATIONS
+    assert out["feasible"] and not out["converged"] and out["kkt_residual"] == stalled
+    # A residual above the acceptable level never ends it early: SLSQP's own test does.
+    monkeypatch.setattr(_tune, "_kkt_residual", lambda *a, **k: 2 * _tune.ACCEPTABLE_KKT)
+    out = _solve_bowl(_wavy_bowl, (0.05, 0.95, 1.0))
+    assert not out["message"].startswith(("acceptable", "converged"))
+    assert out["iterations"] > _tune.ACCEPTABLE_ITERATIONS
+
+
 class _Recorder:
     """A fake batched program: answers every row with ``(2 z, Σ z)`` and records the
     starts and points of each batched call."""

@@ -29,7 +29,10 @@ tenth of the box, not all of it). An infeasible start is first restored: L-BFGS-
 its squared violation ``Σ max(c + margin, 0)²`` until that is zero, a margin inside the
 constraints (or for at most ``RESTORATION_STEPS``); its line search only lets the
 violation fall, so the start is moved into the feasible region by descent instead of
-being thrown across the box.
+being thrown across the box. SLSQP is ended at the first feasible iterate within the KKT tolerance
+that ``converged`` reports, or at IPOPT's "acceptable" level held for 10 iterates
+(:func:`_solve`): its own test, on the change in the objective and the constraints'
+violation, was rarely met at P_pass's kinks, where it stalled.
 
 The starts run in lockstep: each start's SLSQP runs in its own host thread, and its
 requests for the constraints at a new point wait until every start still running has
@@ -71,6 +74,12 @@ KKT_TOLERANCE = 1e-4
 #: ... measured over the gradients at the iterates within this distance (∞-norm, in the
 #: normalised variables) of the result (:func:`_kkt_residual`: kinks of P_pass).
 KKT_RADIUS = 1e-4
+#: SLSQP is also ended after this many successive feasible iterates whose KKT residual
+#: is within ACCEPTABLE_KKT (IPOPT's ``acceptable_iter`` and ``acceptable_tol``): at a
+#: kink of P_pass its line search can stall for dozens of iterations short of
+#: KKT_TOLERANCE. Such a result is not reported converged unless it is within that.
+ACCEPTABLE_ITERATIONS = 10
+ACCEPTABLE_KKT = 1e-3
 #: Rows of the largest batched program: a round's requests beyond it go through it in
 #: chunks, so every batch of this many starts or more shares one compiled program.
 MAX_ROWS = 8
@@ -397,13 +406,18 @@ def tune_plans(vehicle, plans: Plan, obstacles, goal, goal_tolerance: float,
     - ``feasible``: ``P_pass >= min_pass − 10⁻³``, the goal within ``goal_tolerance``
       (+0.1 %) and, if asked, the heading within its tolerance;
     - ``converged``: the result is feasible and the projected gradient of the
-      Lagrangian, ``kkt_residual``, is below ``KKT_TOLERANCE`` (whatever SLSQP's reason
-      for stopping, in ``message``: at an optimum it often reports a failed line search);
-      its multipliers are fitted over the constraints' gradients at the result and at
-      the iterates within ``KKT_RADIUS`` of it (P_pass has kinks: :func:`_kkt_residual`);
+      Lagrangian, ``kkt_residual``, is below ``KKT_TOLERANCE`` (whatever the reason
+      for stopping, in ``message``: at an optimum SLSQP often reports a failed line
+      search); its multipliers are fitted over the constraints' gradients at the result
+      and at the iterates within ``KKT_RADIUS`` of it (P_pass has kinks:
+      :func:`_kkt_residual`);
     - ``violation``: the largest scaled constraint violation (0 where feasible);
-      ``message``: SLSQP's reason for stopping; ``iterations`` (the restoration's
-      included); ``pruned``: the start
+      ``message``: why the start stopped: ``"converged: ..."`` at the first feasible
+      iterate within ``KKT_TOLERANCE``; ``"acceptable: ..."`` after
+      ``ACCEPTABLE_ITERATIONS`` successive feasible iterates within ``ACCEPTABLE_KKT``
+      (not converged unless within ``KKT_TOLERANCE``; SLSQP had stalled at a kink);
+      otherwise SLSQP's own reason; ``iterations`` (the restoration's included);
+      ``pruned``: the start
       was ended by ``prune`` (then not converged, with its best iterate);
     - ``history``: per start, a dict of per-iteration lists ``objective``, ``p_pass``,
       ``goal_distance``;
@@ -694,6 +708,15 @@ class _Pruned(Exception):
     """Raised in a start's thread when the lockstep's pruning has ended that start."""
 
 
+class _Converged(Exception):
+    """Raised by SLSQP's callback in :func:`_solve` at a feasible iterate ``z`` that ends
+    the tune (its KKT residual within ``KKT_TOLERANCE``, or the acceptable level held)."""
+
+    def __init__(self, z, message):
+        super().__init__(message)
+        self.z, self.message = z, message
+
+
 def _cached(fn):
     """``fn(z)`` as numpy, remembered for the last ``z``: SLSQP asks for the objective,
     the constraints and their Jacobians at the same point in separate calls."""
@@ -765,16 +788,45 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
         # starts at I, so its first step is the scaled gradient, a tenth of the box
         # rather than all of it (module docstring).
         scale = OBJECTIVE_SCALE
-        res = minimize(lambda z: scale * float(evaluate(z)[0]), start,
-                       jac=lambda z: scale * evaluate(z)[1], bounds=bounds,
-                       method="SLSQP", callback=record, constraints=constraints,
-                       options={"maxiter": max(int(steps) - used, 1),
-                                "ftol": 1e-10 * scale})
-        res.nit += used
-        final = np.clip(np.asarray(res.x, np.float64), 0.0, 1.0)
+        slsqp_iterations = []  # the KKT residual at each SLSQP iterate (∞ if infeasible)
+
+        def check(z):
+            # SLSQP's own test (|Δf| and the constraints' violation both below ftol) is
+            # rarely met where P_pass has kinks: it went on for 50-70 iterations, with
+            # the objective unchanged to 5 digits (benchmarks/README.md). So it is ended
+            # at a feasible iterate whose KKT residual is within KKT_TOLERANCE (the
+            # test ``converged`` reports), or after ACCEPTABLE_ITERATIONS successive
+            # feasible iterates within ACCEPTABLE_KKT (IPOPT's "acceptable" level).
+            record(z)
+            here = seen[-1]
+            residual = np.inf
+            if judge(*here)["feasible"]:
+                near = [j for it, j in zip(seen, jacobians)
+                        if np.max(np.abs(it[0] - here[0])) <= KKT_RADIUS]
+                residual = _kkt_residual(evaluate, here[0], near)
+            slsqp_iterations.append(residual)
+            if residual <= KKT_TOLERANCE:
+                raise _Converged(here[0], "converged: a feasible iterate's KKT residual "
+                                          "is within KKT_TOLERANCE")
+            recent = slsqp_iterations[-ACCEPTABLE_ITERATIONS:]
+            if len(recent) == ACCEPTABLE_ITERATIONS and max(recent) <= ACCEPTABLE_KKT:
+                raise _Converged(here[0], f"acceptable: {ACCEPTABLE_ITERATIONS} successive "
+                                          "feasible iterates within ACCEPTABLE_KKT")
+
+        try:
+            res = minimize(lambda z: scale * float(evaluate(z)[0]), start,
+                           jac=lambda z: scale * evaluate(z)[1], bounds=bounds,
+                           method="SLSQP", callback=check, constraints=constraints,
+                           options={"maxiter": max(int(steps) - used, 1),
+                                    "ftol": 1e-10 * scale})
+            res_x, message, nit = res.x, str(res.message), int(res.nit)
+        except _Converged as stop:
+            res_x, message, nit = stop.z, stop.message, len(slsqp_iterations)
+        nit += used
+        final = np.clip(np.asarray(res_x, np.float64), 0.0, 1.0)
         record(final)
     except _Pruned:
-        res = None
+        final = None
 
     def best_iterate():
         cands = [judge(*it) for it in seen]
@@ -784,7 +836,7 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
 
     history = lambda its: {k: [judge(*it)[k] for it in its]  # noqa: E731
                            for k in ("objective", "p_pass", "goal_distance")}
-    if res is None:  # pruned: its best iterate so far, not judged for convergence
+    if final is None:  # pruned: its best iterate so far, not judged for convergence
         out = best_iterate()
         out.update(kkt_residual=np.inf, converged=False, pruned=True,
                    message="pruned: ranked below the starts kept (successive halving)",
@@ -805,8 +857,8 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
     # often ends with "Positive directional derivative for linesearch" (rounding defeats
     # its line search there), and the batch's rows differ from a single start's by rounding.
     out["converged"] = bool(out["feasible"] and out["kkt_residual"] <= KKT_TOLERANCE)
-    out["message"] = str(res.message)
-    out["iterations"] = int(res.nit)
+    out["message"] = message
+    out["iterations"] = nit
     out["pruned"] = False
     out["history"] = history(seen[:-1])
     return out
