@@ -788,7 +788,7 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
         # starts at I, so its first step is the scaled gradient, a tenth of the box
         # rather than all of it (module docstring).
         scale = OBJECTIVE_SCALE
-        slsqp_iterations = []  # the KKT residual at each SLSQP iterate (∞ if infeasible)
+        residuals = []  # the KKT residual at each SLSQP iterate (∞ where infeasible)
 
         def check(z):
             # SLSQP's own test (|Δf| and the constraints' violation both below ftol) is
@@ -804,11 +804,11 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
                 near = [j for it, j in zip(seen, jacobians)
                         if np.max(np.abs(it[0] - here[0])) <= KKT_RADIUS]
                 residual = _kkt_residual(evaluate, here[0], near)
-            slsqp_iterations.append(residual)
+            residuals.append(residual)
             if residual <= KKT_TOLERANCE:
                 raise _Converged(here[0], "converged: a feasible iterate's KKT residual "
                                           "is within KKT_TOLERANCE")
-            recent = slsqp_iterations[-ACCEPTABLE_ITERATIONS:]
+            recent = residuals[-ACCEPTABLE_ITERATIONS:]
             if len(recent) == ACCEPTABLE_ITERATIONS and max(recent) <= ACCEPTABLE_KKT:
                 raise _Converged(here[0], f"acceptable: {ACCEPTABLE_ITERATIONS} successive "
                                           "feasible iterates within ACCEPTABLE_KKT")
@@ -821,7 +821,7 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
                                     "ftol": 1e-10 * scale})
             res_x, message, nit = res.x, str(res.message), int(res.nit)
         except _Converged as stop:
-            res_x, message, nit = stop.z, stop.message, len(slsqp_iterations)
+            res_x, message, nit = stop.z, stop.message, len(residuals)
         nit += used
         final = np.clip(np.asarray(res_x, np.float64), 0.0, 1.0)
         record(final)
