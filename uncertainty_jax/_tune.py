@@ -29,10 +29,10 @@ tenth of the box, not all of it). An infeasible start is first restored: L-BFGS-
 its squared violation ``Σ max(c + margin, 0)²`` until that is zero, a margin inside the
 constraints (or for at most ``RESTORATION_STEPS``); its line search only lets the
 violation fall, so the start is moved into the feasible region by descent instead of
-being thrown across the box. SLSQP is ended at the first feasible iterate within the KKT tolerance
-that ``converged`` reports, or at IPOPT's "acceptable" level held for 10 iterates
-(:func:`_solve`): its own test, on the change in the objective and the constraints'
-violation, was rarely met at P_pass's kinks, where it stalled.
+being thrown across the box. SLSQP is ended at the first feasible iterate within the
+KKT tolerance that ``converged`` reports, or at IPOPT's "acceptable" level held for 10
+iterates (:func:`_solve`): its own test, on the change in the objective and the
+constraints' violation, was rarely met at P_pass's kinks, where it stalled.
 
 The starts run in lockstep: each start's SLSQP runs in its own host thread, and its
 requests for the constraints at a new point wait until every start still running has
@@ -745,6 +745,13 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
         seen.append((np.array(z, np.float64), c.copy(), float(lf), end.copy()))
         jacobians.append(jac.copy())
 
+    def residual_at(z):
+        # The KKT residual at z, over the constraints' Jacobians there and at the
+        # iterates within KKT_RADIUS of it (:func:`_kkt_residual`).
+        near = [j for it, j in zip(seen, jacobians)
+                if np.max(np.abs(it[0] - z)) <= KKT_RADIUS]
+        return _kkt_residual(evaluate, z, near)
+
     def judge(z, c, lf, end):
         x = lo + (hi - lo) * z.reshape(-1, 3)
         vel = np.stack([x[:, 0], sway, x[:, 1]], -1)
@@ -799,11 +806,7 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
             # feasible iterates within ACCEPTABLE_KKT (IPOPT's "acceptable" level).
             record(z)
             here = seen[-1]
-            residual = np.inf
-            if judge(*here)["feasible"]:
-                near = [j for it, j in zip(seen, jacobians)
-                        if np.max(np.abs(it[0] - here[0])) <= KKT_RADIUS]
-                residual = _kkt_residual(evaluate, here[0], near)
+            residual = residual_at(here[0]) if judge(*here)["feasible"] else np.inf
             residuals.append(residual)
             if residual <= KKT_TOLERANCE:
                 raise _Converged(here[0], "converged: a feasible iterate's KKT residual "
@@ -847,10 +850,7 @@ def _solve(minimize, evaluate, z0, steps, lo, hi, sway, goal, tol, min_pass, goa
     if not out["feasible"]:
         out, z_out = best_iterate(), None
     try:
-        near = [j for it, j in zip(seen, jacobians)
-                if np.max(np.abs(it[0] - z_out)) <= KKT_RADIUS] if z_out is not None else []
-        out["kkt_residual"] = _kkt_residual(evaluate, z_out, near) if z_out is not None \
-            else np.inf
+        out["kkt_residual"] = residual_at(z_out) if z_out is not None else np.inf
     except _Pruned:  # pruned after SLSQP had stopped: its result, not judged
         out["kkt_residual"] = np.inf
     # Converged is judged by the KKT residual, not by SLSQP's exit: at an optimum SLSQP
