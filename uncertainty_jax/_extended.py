@@ -252,9 +252,11 @@ def mean_step(vehicle, trims, a0, d, velocities, sched, m, j, f, h, cov=None, sh
         pred = lin + mv(gg, dj + n0)
         return lin + mv(gg, dj + 0.5 * (n0 + n(pred)))
 
-    half = MEAN_SUBSTEPS // 2
-    mid = jax.lax.fori_loop(0, half, heun, m)
-    new = jax.lax.fori_loop(0, half, heun, mid)
+    def sub_step(i, carry):  # one loop, the midpoint kept on the way: one body to compile
+        x = heun(i, carry[0])
+        return x, jnp.where(i == MEAN_SUBSTEPS // 2 - 1, x, carry[1])
+
+    new, mid = jax.lax.fori_loop(0, MEAN_SUBSTEPS, sub_step, (m, m))
     if cov is None:
         jac = local_jacobian_t(vehicle, trim, nu, mid if shift is None else mid + shift)
     else:
@@ -344,14 +346,24 @@ def drift_hessian(vehicle, trims, velocities, j, mid, cov):
     f0, axes, cross = f[0], f[1:13].reshape(6, 2, 6), f[13:].reshape(len(pairs), 2, 6)
     sums = axes[:, 0] + axes[:, 1] - 2 * f0  # (6, 6): [a, out], sₐ² H[:, a, a]
     diag = sums / step[:, None] ** 2
-    off = [(cross[q, 0] + cross[q, 1] - 2 * f0 - sums[a] - sums[b]) / (2 * step[a] * step[b])
-           for q, (a, b) in enumerate(pairs)]  # (6,) each
-    # Assembled from slices: scatters into the (6, 6, 6) were loops on XLA's CPU
-    # backend, about 8 % of the position process's time in a profile.
-    place = {pair: q for q, pair in enumerate(pairs)}
-    cols = [diag[a] if a == b else off[place[(min(a, b), max(a, b))]]
-            for a in range(6) for b in range(6)]
-    return jnp.stack(cols, -1).reshape(6, 6, 6)
+    # The pairs run a = 0, b = 1..5; a = 1, b = 2..5; ...: each a's block of rows is
+    # contiguous, so the pairs' a- and b-terms are blocks of slices (no gather), and the
+    # off-diagonal entries are computed in one (15, 6) array.
+    first = lambda x: jnp.concatenate([jnp.broadcast_to(x[a:a + 1], (5 - a,) + x.shape[1:])  # noqa: E731
+                                       for a in range(5)])
+    second = lambda x: jnp.concatenate([x[a + 1:] for a in range(5)])  # noqa: E731
+    off = ((cross[:, 0] + cross[:, 1] - 2 * f0 - first(sums) - second(sums))
+           / (2 * first(step) * second(step))[:, None])  # (15, 6): [pair, out]
+    # Assembled as U + Uᵀ + diag, U the strict upper triangle (its rows zero-padded
+    # slices of ``off``), not by scatters, which were loops on XLA's CPU backend (about
+    # 8 % of the position process's time in a profile): [a, b, out], then out first.
+    starts = np.cumsum([0] + [5 - a for a in range(5)])
+    upper = jnp.stack([jnp.concatenate([jnp.zeros((a + 1, 6), off.dtype),
+                                        off[starts[a]:starts[a + 1]]]) for a in range(5)]
+                      + [jnp.zeros((6, 6), off.dtype)])
+    eye = jnp.eye(6, dtype=off.dtype)
+    full = upper + jnp.swapaxes(upper, 0, 1) + eye[:, :, None] * diag[:, None, :]
+    return jnp.moveaxis(full, -1, 0)
 
 
 #: Size of the correction state carried along the extended scan: the mean's correction
@@ -398,15 +410,20 @@ def cholesky_psd(s):
     n = s.shape[-1]
     eps = jnp.finfo(s.dtype).eps
     scale = jnp.max(jnp.abs(jnp.diagonal(s)))
+    index = jnp.arange(n)
     cols = []
     for j in range(n):
-        d = s[j, j] - sum(cols[k][j] ** 2 for k in range(j)) if j else s[j, j]
+        # The column's remainder s[:, j] − Σ_{k<j} lₖ lₖ[j]; its j-th entry is the pivot.
+        if j:
+            done = jnp.stack(cols, axis=-1)  # (n, j)
+            rest = s[:, j] - mv(done, done[j])
+        else:
+            rest = s[:, j]
+        d = rest[j]
         ok = d > 64 * eps * scale
         root = jnp.sqrt(jnp.where(ok, d, 1.0))
-        rest = s[:, j] - sum(cols[k] * cols[k][j] for k in range(j)) if j else s[:, j]
-        col = jnp.where(ok, rest / root, 0.0)
-        col = jnp.where(jnp.arange(n) > j, col, 0.0).at[j].set(jnp.where(ok, root, 0.0))
-        cols.append(col)
+        col = jnp.where(index > j, rest / root, jnp.where(index == j, root, 0.0))
+        cols.append(jnp.where(ok, col, 0.0))
     return jnp.stack(cols, axis=-1)
 
 

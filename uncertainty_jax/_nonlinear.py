@@ -27,7 +27,12 @@ def closed_loop_drift(vehicle, trim, nu_r, pose_r, state):
     # Products as broadcast-reduces (``_linalg.mv``) and rotations written out: under
     # vmap a batched ``@`` of these tiny matrices is one library call per matrix on XLA's
     # CPU backend, and this drift is evaluated at every step of every path or plan.
-    e_local = _rotate(-pose_r[2], eta - pose_r)
+    return _drift(vehicle, trim, nu_r, nu, eta, _rotate(-pose_r[2], eta - pose_r))
+
+
+def _drift(vehicle, trim, nu_r, nu, eta, e_local):
+    """:func:`closed_loop_drift` given the pose error in the reference's frame,
+    ``e_local = J(ψ_r)ᵀ(η − η_r)``."""
     k = trim.gains
     tau = -mv(k[:, :3], nu - nu_r) - mv(k[:, 3:], e_local) + trim.tau
     nu_dot = vehicle.body(nu, vehicle.saturate(tau))
@@ -35,9 +40,11 @@ def closed_loop_drift(vehicle, trim, nu_r, pose_r, state):
 
 
 def _rotate(psi, x):
-    """``J(ψ) x`` of (2) for one 3-vector."""
+    """``J(ψ) x`` of (2) for one 3-vector (each element of ``x`` sliced once: this is
+    traced dozens of times in the extended scan's step)."""
     c, s = jnp.cos(psi), jnp.sin(psi)
-    return jnp.stack([c * x[0] - s * x[1], s * x[0] + c * x[1], x[2]])
+    x0, x1 = x[0], x[1]
+    return jnp.stack([c * x0 - s * x1, s * x0 + c * x1, x[2]])
 
 
 def local_drift(vehicle, trim, nu_r, e):
@@ -56,9 +63,9 @@ def local_drift(vehicle, trim, nu_r, e):
     **Arguments:** ``vehicle`` (unbatched), ``trim`` (one maneuver's), ``nu_r`` (3,),
     ``e`` (6,). **Returns:** (6,).
     """
-    zero = jnp.zeros_like(nu_r)
-    f = closed_loop_drift(vehicle, trim, nu_r, zero, jnp.concatenate([nu_r + e[:3], e[3:]]))
+    # closed_loop_drift with the reference at the origin, where J(ψ_r)ᵀ(η − η_r) = η.
     eps = e[3:]
+    f = _drift(vehicle, trim, nu_r, nu_r + e[:3], eps, eps)
     rotating = nu_r[2] * jnp.stack([-eps[1], eps[0], jnp.zeros_like(eps[0])])
     return jnp.concatenate([f[:3], f[3:] - nu_r - rotating])
 
@@ -102,7 +109,7 @@ def local_velocity(nu_r, e):
 
 def velocity_states(e):
     """``e``'s states :data:`VELOCITY_STATES` (..., 3) (as slices, not a gather)."""
-    return jnp.stack([e[..., i] for i in VELOCITY_STATES], -1)
+    return jnp.concatenate([e[..., i:i + 1] for i in VELOCITY_STATES], -1)
 
 
 def ground_velocity(nu_r, q):
