@@ -208,6 +208,97 @@ def test_pass_probability_follows_the_nonlinear_plant(tank, paper):
     assert frac - p_ref > 0.03
 
 
+@pytest.mark.parametrize("name", ["tank", "fully actuated", "otter"])
+def test_closure_terms_against_independent_derivatives(name):
+    """The pieces of the third-moment closure (``_extended``), each against a reference
+    that does not share its code: the drift's Hessian by its differences against
+    central second differences of the hand-written numpy drift (a :class:`Vehicle`), and
+    (the Otter, whose every state couples) against the documented differences written
+    out pair by pair and, loosely, ``jax.hessian`` (its cross-flow drag's curvature
+    varies within the steps); the PSD Cholesky factor against numpy's (full rank) and as
+    a square root with zero columns (rank deficient); the curvature drift's slope
+    against central differences of its value."""
+    from uncertainty_jax._extended import (HESSIAN_FLOOR, cholesky_psd,
+                                           curvature_and_slope, curvature_drift,
+                                           drift_hessian)
+
+    veh = {"tank": uj.towing_tank, "fully actuated": fully_actuated, "otter": uj.otter}[name]()
+    if name == "otter":
+        vel = jnp.array([[1.5, 0.0, 0.0], [1.4, 0.0, 0.12]])
+        e = np.array([0.08, -0.05, 0.02, 0.3, -0.4, 0.2])
+    else:
+        vel = jnp.array([[0.3, 0.02, 0.2], [0.25, 0.0, -0.1]])
+        e = np.array([0.05, -0.03, 0.02, 0.1, -0.2, 0.4])
+    trims = veh.trim(vel)
+    eye = np.eye(6)
+    # At a vanishing spread the steps are HESSIAN_FLOOR = 1e-3: truncation O(1e-6).
+    tiny = 1e-14 * jnp.eye(6)
+    hess = np.asarray(jax.jit(lambda x, c: drift_hessian(veh, trims, vel, 1, x, c))(
+        jnp.asarray(e), tiny))
+    if name == "otter":
+        drift = jax.jit(jax.vmap(lambda x: local_drift(veh, trims.at(1), vel[1], x)))
+        step = np.sqrt(np.diagonal(np.asarray(tiny)) + HESSIAN_FLOOR**2)
+        pts, where = [e], {}
+        for a in range(6):
+            for b in range(a, 6):
+                for sign in (1, -1):
+                    where[a, b, sign] = len(pts)
+                    pts.append(e + sign * (step[a] * eye[a] + (step[b] * eye[b] if b != a
+                                                                 else 0.0)))
+        f = np.asarray(drift(jnp.asarray(np.array(pts))))
+        ref = np.empty((6, 6, 6))
+        for a in range(6):
+            for b in range(6):
+                lo, hi = min(a, b), max(a, b)
+                pa = f[where[a, a, 1]] + f[where[a, a, -1]] - 2 * f[0]
+                if a == b:
+                    ref[:, a, b] = pa / step[a] ** 2
+                else:
+                    pb = f[where[b, b, 1]] + f[where[b, b, -1]] - 2 * f[0]
+                    ref[:, a, b] = (f[where[lo, hi, 1]] + f[where[lo, hi, -1]] - 2 * f[0]
+                                    - pa - pb) / (2 * step[a] * step[b])
+        exact = np.asarray(jax.jit(jax.hessian(
+            lambda x: local_drift(veh, trims.at(1), vel[1], x)))(jnp.asarray(e)))
+        np.testing.assert_allclose(hess, exact, atol=0.03 * np.max(np.abs(exact)))
+        np.testing.assert_allclose(hess, ref, rtol=1e-9, atol=1e-9 * np.max(np.abs(ref)))
+    else:
+        h = 1e-4
+        fd = lambda x: local_drift_np(veh, np.asarray(vel[1]), x)  # noqa: E731
+        ref = np.empty((6, 6, 6))
+        for a in range(6):
+            for b in range(6):
+                pa, pb = h * eye[a], h * eye[b]
+                ref[:, a, b] = (fd(e + pa + pb) - fd(e + pa - pb) - fd(e - pa + pb)
+                                + fd(e - pa - pb)) / (4 * h * h)
+        np.testing.assert_allclose(hess, ref, atol=2e-5 * max(1.0, np.max(np.abs(ref))))
+    assert np.max(np.abs(ref)) > 0.05  # the kinematics' curvature at least
+    np.testing.assert_array_equal(hess, np.swapaxes(hess, 1, 2))
+
+    rng = np.random.default_rng(3)
+    factor = jax.jit(cholesky_psd)
+    for rank in (6, 3):
+        a = rng.normal(size=(6, rank))
+        s = 1e-3 * a @ a.T
+        lower = np.asarray(factor(jnp.asarray(s)))
+        assert np.all(np.triu(lower, 1) == 0.0)
+        np.testing.assert_allclose(lower @ lower.T, s, atol=1e-15)
+        if rank == 6:
+            np.testing.assert_allclose(lower, np.linalg.cholesky(s), rtol=1e-10, atol=1e-15)
+        else:
+            assert np.sum(np.all(lower == 0.0, axis=0)) == 6 - rank
+
+    a = rng.normal(size=(6, 6))
+    cov = jnp.asarray(1e-3 * (a @ a.T + np.eye(6)) / 6)
+    mid = jnp.asarray(e)
+    c, slope_t = jax.jit(lambda m: curvature_and_slope(veh, trims, vel, 1, m, cov))(mid)
+    value = jax.jit(jax.vmap(lambda m: curvature_drift(veh, trims, vel, 1, m, cov, cov)))
+    np.testing.assert_allclose(c, value(mid[None])[0], rtol=1e-13, atol=1e-16)
+    h = 1e-6
+    plus, minus = value(mid + h * jnp.eye(6)), value(mid - h * jnp.eye(6))
+    fd = (np.asarray(plus) - np.asarray(minus)) / (2 * h)  # row i: ∂c/∂m_i
+    np.testing.assert_allclose(slope_t, fd, atol=1e-6 * max(1.0, np.max(np.abs(fd))))
+
+
 def test_principal_root_derivative_rule():
     """The sigma points' square root (``_extended.principal_root``): its derivative rule
     against central differences of an unscented average (which does not depend on the

@@ -304,9 +304,8 @@ def curvature_and_slope(vehicle, trims, velocities, j, mid, cov):
         return curvature_drift(vehicle, trims, velocities, j, x, cov, cov)
 
     basis = jnp.eye(6, dtype=mid.dtype)
-    c = c_of(mid)
-    slope_t = jax.vmap(lambda v: jax.jvp(c_of, (mid,), (v,))[1])(basis)
-    return c, slope_t
+    # ``c`` is the JVP's primal, unbatched (traced once, not a second time on its own).
+    return jax.vmap(lambda v: jax.jvp(c_of, (mid,), (v,)), out_axes=(None, 0))(basis)
 
 
 #: Steps of the differences of :func:`drift_hessian`, in standard deviations of each
